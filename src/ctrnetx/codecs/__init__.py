@@ -1,0 +1,1 @@
+"""Keypoint heatmap encoding and decoding (argmax, soft-argmax, DARK)."""

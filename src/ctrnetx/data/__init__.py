@@ -1,0 +1,1 @@
+"""Episode format, dataset loaders and the synthetic dataset writer."""

@@ -1,0 +1,1 @@
+"""Metrics (ADD, AUC, IoU), reports and plots."""

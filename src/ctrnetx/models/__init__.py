@@ -1,0 +1,1 @@
+"""Networks: keypoint heatmaps + segmentation + part visibility, and visibility classifiers."""

@@ -1,0 +1,1 @@
+"""Calibration: images + joints -> keypoints -> visibility -> PnP (single frame or batch)."""

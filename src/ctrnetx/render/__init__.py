@@ -1,0 +1,1 @@
+"""Synthetic rendering (pybullet) and differentiable silhouettes (torch)."""

@@ -1,0 +1,199 @@
+"""`Robot`: a URDF compiled once into tensors for batched, differentiable forward kinematics,
+plus keypoint sets and part groups read from data.
+
+A robot is data: `Robot` is built from a URDF and a small spec (see `ctrnetx.robot.spec`);
+there is no class per robot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ctrnetx.errors import InputError
+from ctrnetx.geometry.se3 import axis_angle_to_matrix, inverse, make_transform
+from ctrnetx.robot.urdf import URDFModel, VisualMesh
+
+
+@dataclass(frozen=True)
+class KeypointSet:
+    """Keypoints fixed to links: `offsets (K, 3)` in each link's frame (m), names and part labels."""
+
+    name: str
+    names: tuple[str, ...]
+    links: tuple[str, ...]
+    offsets: np.ndarray
+    parts: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+@dataclass
+class Robot:
+    """A kinematic tree with named actuated joints, meshes, keypoint sets and part groups.
+
+    Build it with `ctrnetx.robot.load_robot`; fields are plain data. Keypoint sets are
+    built lazily from `keypoint_set_builders` (name -> function returning a `KeypointSet`).
+    """
+
+    name: str
+    urdf: URDFModel
+    base_link: str
+    joint_names: tuple[str, ...]
+    default_joint_values: dict[str, float]
+    parts: dict[str, tuple[str, ...]]
+    keypoint_set_builders: dict[str, Callable[[], KeypointSet]]
+    link_names: tuple[str, ...] = field(init=False)
+    _joint_order: list = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        children: dict[str, list] = {}
+        for j in self.urdf.joints:
+            children.setdefault(j.parent, []).append(j)
+        order, links = [], [self.urdf.root]
+        stack = [self.urdf.root]
+        while stack:  # breadth-first: a parent joint always comes before its children
+            ln = stack.pop(0)
+            for j in children.get(ln, []):
+                order.append(j)
+                links.append(j.child)
+                stack.append(j.child)
+        self.link_names = tuple(links)
+        self._joint_order = order
+        known = {j.name: j for j in self.urdf.joints}
+        for jn in self.joint_names:
+            if jn not in known:
+                raise InputError(f"robot '{self.name}': joint '{jn}' is not in the URDF (joints: {', '.join(known)})")
+            if known[jn].type == "fixed":
+                raise InputError(f"robot '{self.name}': joint '{jn}' is fixed and cannot be actuated")
+        if self.base_link not in self.link_names:
+            raise InputError(f"robot '{self.name}': base link '{self.base_link}' is not in the URDF")
+        for part, plinks in self.parts.items():
+            for ln in plinks:
+                if ln not in self.link_names:
+                    raise InputError(f"robot '{self.name}': part '{part}' names unknown link '{ln}'")
+        self._link_index = {n: i for i, n in enumerate(self.link_names)}
+        self._parent_index = [-1] + [self._link_index[j.parent] for j in order]
+        self._origins = torch.tensor(np.stack([j.T_parent_joint for j in order]) if order else np.zeros((0, 4, 4)))
+        self._axes = torch.tensor(np.stack([j.axis for j in order]) if order else np.zeros((0, 3)))
+        self._q_index = {n: i for i, n in enumerate(self.joint_names)}
+        self._built_sets: dict[str, KeypointSet] = {}
+
+    # ------------------------------------------------------------------ joints
+    @property
+    def num_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def joint_limits(self) -> np.ndarray:
+        """`(J, 2)` lower and upper limits of the actuated joints (rad or m)."""
+        by_name = {j.name: j for j in self.urdf.joints}
+        return np.array([[by_name[n].lower, by_name[n].upper] for n in self.joint_names], dtype=np.float64)
+
+    def link_index(self, link: str) -> int:
+        if link not in self._link_index:
+            raise InputError(f"robot '{self.name}' has no link '{link}'")
+        return self._link_index[link]
+
+    def check_joints(self, q) -> torch.Tensor:
+        """Validate joint values `(B, J)` or `(J,)`; return a `(B, J)` tensor. Raises `InputError`."""
+        q = torch.as_tensor(q)
+        if not q.is_floating_point():
+            q = q.to(torch.float64)
+        if q.dim() == 1:
+            q = q.unsqueeze(0)
+        if q.dim() != 2 or q.shape[1] != self.num_joints:
+            raise InputError(
+                f"robot '{self.name}' has {self.num_joints} joints ({', '.join(self.joint_names)}), "
+                f"got joint values of shape {tuple(q.shape)}"
+            )
+        if not torch.isfinite(q).all():
+            rows = torch.nonzero(~torch.isfinite(q).all(1)).flatten().tolist()
+            raise InputError(f"joint values contain NaN or infinity (rows {rows[:5]}); fix the joint readings")
+        return q
+
+    def _joint_value(self, joint, q: torch.Tensor, extra: dict[str, float]) -> torch.Tensor:
+        if joint.name in self._q_index:
+            return q[:, self._q_index[joint.name]]
+        if joint.mimic is not None:
+            src = next(j for j in self.urdf.joints if j.name == joint.mimic)
+            return joint.mimic_multiplier * self._joint_value(src, q, extra) + joint.mimic_offset
+        value = extra.get(joint.name, self.default_joint_values.get(joint.name, 0.0))
+        return torch.full((q.shape[0],), float(value), dtype=q.dtype, device=q.device)
+
+    # ------------------------------------------------------------------ kinematics
+    def forward_kinematics(self, q, extra_joints: dict[str, float] | None = None) -> torch.Tensor:
+        """Batched FK: joint values `(B, J)` (rad / m) -> `T_base_link` `(B, L, 4, 4)` in `link_names` order.
+
+        Joints that are not actuated take `extra_joints[name]`, else the spec's default, else 0
+        (mimic joints follow their source). Differentiable with respect to `q`.
+        """
+        q = self.check_joints(q)
+        extra = extra_joints or {}
+        B, dtype, device = q.shape[0], q.dtype, q.device
+        origins = self._origins.to(dtype=dtype, device=device)
+        axes = self._axes.to(dtype=dtype, device=device)
+        eye = torch.eye(4, dtype=dtype, device=device).expand(B, 4, 4)
+        T = [eye]
+        for i, joint in enumerate(self._joint_order):
+            T_parent = T[self._parent_index[i + 1]]
+            T_joint = T_parent @ origins[i]
+            if joint.type in ("revolute", "continuous"):
+                angle = self._joint_value(joint, q, extra)
+                R = axis_angle_to_matrix(axes[i] * angle.unsqueeze(-1))
+                motion = make_transform(R, torch.zeros(B, 3, dtype=dtype, device=device))
+                T_joint = T_joint @ motion
+            elif joint.type == "prismatic":
+                d = self._joint_value(joint, q, extra)
+                motion = make_transform(torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3), axes[i] * d.unsqueeze(-1))
+                T_joint = T_joint @ motion
+            T.append(T_joint)
+        T_root_link = torch.stack(T, 1)
+        base = self._link_index[self.base_link]
+        if base == 0:
+            return T_root_link
+        return inverse(T_root_link[:, base : base + 1]) @ T_root_link
+
+    # ------------------------------------------------------------------ keypoints
+    @property
+    def keypoint_set_names(self) -> tuple[str, ...]:
+        return tuple(self.keypoint_set_builders)
+
+    def keypoint_set(self, set_name: str) -> KeypointSet:
+        """The named keypoint set, built on first use (mesh sampling is not free) and cached."""
+        if set_name not in self.keypoint_set_builders:
+            raise InputError(f"robot '{self.name}' has no keypoint set '{set_name}' (available: {', '.join(self.keypoint_set_builders)})")
+        if set_name not in self._built_sets:
+            self._built_sets[set_name] = self.keypoint_set_builders[set_name]()
+        return self._built_sets[set_name]
+
+    def keypoints(self, q, set_name: str, extra_joints: dict[str, float] | None = None, T_base_link: torch.Tensor | None = None) -> torch.Tensor:
+        """3D keypoints in the base frame, `(B, K, 3)` (m), for joint values `(B, J)`.
+
+        Pass a precomputed `T_base_link` `(B, L, 4, 4)` to skip FK.
+        """
+        kps = self.keypoint_set(set_name)
+        if T_base_link is None:
+            T_base_link = self.forward_kinematics(q, extra_joints)
+        idx = torch.tensor([self._link_index[ln] for ln in kps.links], device=T_base_link.device)
+        T = T_base_link[:, idx]  # (B, K, 4, 4)
+        off = torch.as_tensor(kps.offsets, dtype=T.dtype, device=T.device)
+        return (T[..., :3, :3] @ off.unsqueeze(-1)).squeeze(-1) + T[..., :3, 3]
+
+    def part_of_link(self, link: str) -> str | None:
+        for part, plinks in self.parts.items():
+            if link in plinks:
+                return part
+        return None
+
+    def meshes(self, link: str) -> list[VisualMesh]:
+        """Visual meshes of a link (file, `T_link_mesh`, scale), for rendering."""
+        return self.urdf.links[link].visuals
+
+    @property
+    def part_names(self) -> tuple[str, ...]:
+        return tuple(self.parts)

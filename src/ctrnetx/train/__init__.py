@@ -1,0 +1,1 @@
+"""Training loops: keypoint pre-training, visibility few-shot training, self-training."""

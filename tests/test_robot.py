@@ -1,0 +1,112 @@
+import numpy as np
+import pybullet as p
+import pytest
+import torch
+
+from ctrnetx.errors import InputError
+from ctrnetx.robot import load_robot
+from ctrnetx.robot.spec import robot_from_urdf_model
+from ctrnetx.robot.urdf import parse_urdf
+from tests.conftest import random_joints
+
+TWO_LINK = """
+<robot name="two_link">
+  <link name="base"/>
+  <link name="upper"/>
+  <link name="tip"/>
+  <joint name="shoulder" type="revolute">
+    <parent link="base"/><child link="upper"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3"/>
+  </joint>
+  <joint name="elbow" type="revolute">
+    <parent link="upper"/><child link="tip"/>
+    <origin xyz="0.5 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3"/>
+  </joint>
+</robot>
+"""
+
+
+def test_fk_matches_pybullet_link_frames(panda, rng):
+    import pybullet_data
+
+    cid = p.connect(p.DIRECT)
+    try:
+        body = p.loadURDF(pybullet_data.getDataPath() + "/franka_panda/panda.urdf", useFixedBase=True, physicsClientId=cid)
+        names = {p.getJointInfo(body, i, physicsClientId=cid)[12].decode(): i for i in range(p.getNumJoints(body, physicsClientId=cid))}
+        joint_ids = {p.getJointInfo(body, i, physicsClientId=cid)[1].decode(): i for i in range(p.getNumJoints(body, physicsClientId=cid))}
+        Q = random_joints(panda, 120, rng)
+        T = panda.forward_kinematics(Q).numpy()
+        worst = 0.0
+        for b in range(len(Q)):
+            for jn, val in zip(panda.joint_names, Q[b].tolist()):
+                p.resetJointState(body, joint_ids[jn], val, physicsClientId=cid)
+            for jn in ("panda_finger_joint1", "panda_finger_joint2"):
+                p.resetJointState(body, joint_ids[jn], 0.04, physicsClientId=cid)
+            for li, ln in enumerate(panda.link_names):
+                if ln == "panda_link0":
+                    continue
+                st = p.getLinkState(body, names[ln], computeForwardKinematics=True, physicsClientId=cid)
+                pos = np.array(st[4])
+                R = np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
+                worst = max(worst, np.abs(T[b, li, :3, 3] - pos).max())
+                assert np.allclose(T[b, li, :3, :3], R, atol=1e-6)
+        assert worst < 1e-6
+    finally:
+        p.disconnect(cid)
+
+
+def test_keypoint_sets(panda):
+    kp = panda.keypoint_set("ctrnetx")
+    assert len(kp) == 12
+    assert kp.parts.count("base") == 6 and kp.parts.count("end_effector") == 6
+    assert kp.links.count("panda_link0") == 6 and kp.links.count("panda_link6") == 3 and kp.links.count("panda_link7") == 3
+    assert np.all(np.linalg.norm(kp.offsets, axis=1) > 0.02)  # spread, not at link origins
+    dream = panda.keypoint_set("dream")
+    assert dream.links == ("panda_link0", "panda_link2", "panda_link3", "panda_link4", "panda_link6", "panda_link7", "panda_hand")
+    q = torch.zeros(3, 7, dtype=torch.float64)
+    pts = panda.keypoints(q, "dream")
+    assert pts.shape == (3, 7, 3)
+    assert pts[0, 1, 2].item() == pytest.approx(0.333)
+
+
+def test_surface_keypoints_lie_on_links(panda):
+    kp = panda.keypoint_set("surface")
+    assert len(kp) == 4 * sum(1 for ln in panda.link_names if panda.meshes(ln))
+    assert set(kp.parts) <= set(panda.part_names)
+
+
+def test_keypoints_gradcheck(panda):
+    q = torch.tensor([[0.1, -0.3, 0.2, -1.5, 0.3, 1.2, 0.4]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: panda.keypoints(x, "ctrnetx"), (q,))
+
+
+def test_inline_two_link_robot():
+    robot = robot_from_urdf_model(parse_urdf(TWO_LINK))
+    assert robot.joint_names == ("shoulder", "elbow")
+    assert robot.link_names == ("base", "upper", "tip")
+    q = torch.tensor([[np.pi / 2, 0.0], [0.0, np.pi / 2]], dtype=torch.float64)
+    tip = robot.keypoints(q, "links")[:, 2]
+    assert torch.allclose(tip, torch.tensor([[0.0, 0.5, 0.1], [0.5, 0.0, 0.1]], dtype=torch.float64), atol=1e-9)
+
+
+def test_bad_inputs(panda, tmp_path):
+    with pytest.raises(InputError, match="7 joints"):
+        panda.forward_kinematics(torch.zeros(2, 6))
+    with pytest.raises(InputError, match="NaN"):
+        panda.forward_kinematics(torch.full((1, 7), float("nan")))
+    with pytest.raises(InputError, match="unknown robot"):
+        load_robot("not_a_robot")
+    with pytest.raises(InputError, match="not found"):
+        load_robot(str(tmp_path / "missing.urdf"))
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot><link name='a'></robot>")
+    with pytest.raises(InputError, match="not valid XML"):
+        load_robot(str(bad))
+    cyc = tmp_path / "two_roots.urdf"
+    cyc.write_text("<robot name='r'><link name='a'/><link name='b'/></robot>")
+    with pytest.raises(InputError, match="one root"):
+        load_robot(str(cyc))
+    with pytest.raises(InputError, match="no keypoint set"):
+        panda.keypoint_set("nope")
