@@ -49,6 +49,42 @@ def robot_info(robot: str = typer.Argument("panda", help="Built-in robot name, r
         typer.echo(f"  keypoint set {set_name}: {len(kp)} points ({', '.join(f'{k}: {v}' for k, v in counts.items())})")
 
 
+@app.command("synth")
+def synth(
+    out: Path = typer.Argument(..., help="Output folder (re-running continues where it stopped)."),
+    regime: str = typer.Option("full", help="full | partial | episode"),
+    num: int = typer.Option(100, help="Number of frames (full, partial) or episodes (episode)."),
+    frames: int = typer.Option(30, help="Frames per episode."),
+    size: str = typer.Option("320x240", help="Image size WxH."),
+    workers: int = typer.Option(2, help="Render processes."),
+    seed: int = typer.Option(0, help="Random seed; the same seed gives the same data."),
+    robot: str = typer.Option("panda", help="Robot name, spec .yaml or .urdf."),
+    backgrounds: Optional[Path] = typer.Option(None, help="Folder of your own photos to use as backgrounds."),
+    preview: bool = typer.Option(False, help="Also write OUT/preview.png with keypoints and masks drawn."),
+) -> None:
+    """Generate domain-randomised synthetic training data or episodes with ground truth."""
+    from ctrnetx.data.preview import write_preview
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+
+    width, height = parse_size(size)
+    cfg = config_from_options(regime, width, height, frames, str(backgrounds) if backgrounds else None)
+    generate(SynthJob(str(out), num, seed, robot, workers), cfg)
+    typer.echo(f"dataset ready: {out}")
+    if preview:
+        typer.echo(f"preview: {write_preview(str(out), str(out / 'preview.png'))}")
+
+
+def parse_size(size: str) -> tuple[int, int]:
+    """'WxH' -> (W, H); raises `InputError` otherwise."""
+    try:
+        w, h = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise InputError(f"size must look like 320x240, got '{size}'") from None
+    if w < 32 or h < 32:
+        raise InputError(f"size {size} is too small; use at least 32x32")
+    return w, h
+
+
 def main() -> None:
     """Console entry point: run the app, turning `InputError` into one line and exit code 2."""
     try:

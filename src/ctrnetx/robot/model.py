@@ -47,6 +47,9 @@ class Robot:
     default_joint_values: dict[str, float]
     parts: dict[str, tuple[str, ...]]
     keypoint_set_builders: dict[str, Callable[[], KeypointSet]]
+    tool_links: tuple[str, ...] = ()  # links of the mounted tool (gripper); synthetic data may swap them
+    flange_link: str | None = None  # where a tool is mounted
+    home_joint_values: tuple[float, ...] | None = None  # a typical working pose (rad), for sampling
     link_names: tuple[str, ...] = field(init=False)
     _joint_order: list = field(init=False, repr=False)
 
@@ -72,6 +75,11 @@ class Robot:
                 raise InputError(f"robot '{self.name}': joint '{jn}' is fixed and cannot be actuated")
         if self.base_link not in self.link_names:
             raise InputError(f"robot '{self.name}': base link '{self.base_link}' is not in the URDF")
+        if self.home_joint_values is not None and len(self.home_joint_values) != len(self.joint_names):
+            raise InputError(f"robot '{self.name}': home_joint_values needs {len(self.joint_names)} values")
+        for ln in (*self.tool_links, *([self.flange_link] if self.flange_link else [])):
+            if ln not in self.link_names:
+                raise InputError(f"robot '{self.name}': tool/flange link '{ln}' is not in the URDF")
         for part, plinks in self.parts.items():
             for ln in plinks:
                 if ln not in self.link_names:
@@ -93,6 +101,14 @@ class Robot:
         """`(J, 2)` lower and upper limits of the actuated joints (rad or m)."""
         by_name = {j.name: j for j in self.urdf.joints}
         return np.array([[by_name[n].lower, by_name[n].upper] for n in self.joint_names], dtype=np.float64)
+
+    def default_home(self) -> np.ndarray:
+        """`home_joint_values`, else the middle of each joint's range (0 for unbounded joints)."""
+        if self.home_joint_values is not None:
+            return np.asarray(self.home_joint_values, dtype=np.float64)
+        lim = self.joint_limits
+        mid = 0.5 * (lim[:, 0] + lim[:, 1])
+        return np.where(np.isfinite(mid), mid, 0.0)
 
     def link_index(self, link: str) -> int:
         if link not in self._link_index:
@@ -185,6 +201,11 @@ class Robot:
         return (T[..., :3, :3] @ off.unsqueeze(-1)).squeeze(-1) + T[..., :3, 3]
 
     def part_of_link(self, link: str) -> str | None:
+        if self.home_joint_values is not None and len(self.home_joint_values) != len(self.joint_names):
+            raise InputError(f"robot '{self.name}': home_joint_values needs {len(self.joint_names)} values")
+        for ln in (*self.tool_links, *([self.flange_link] if self.flange_link else [])):
+            if ln not in self.link_names:
+                raise InputError(f"robot '{self.name}': tool/flange link '{ln}' is not in the URDF")
         for part, plinks in self.parts.items():
             if link in plinks:
                 return part

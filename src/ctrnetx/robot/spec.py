@@ -7,6 +7,9 @@ Robot spec YAML (all keys but `urdf` optional)::
     base_link: panda_link0                          # default: the URDF root
     joints: [panda_joint1, ..., panda_joint7]       # actuated joints in order; default: all movable, non-mimic
     default_joint_values: {panda_finger_joint1: 0.04}
+    tool_links: [panda_hand]                        # the mounted gripper; synthetic data may swap it
+    flange_link: panda_link8                        # where a tool is mounted
+    home_joint_values: [0, -0.785, 0, -2.356, 0, 1.571, 0.785]  # a typical working pose, for sampling
     parts:                                          # part name -> links; default: every link its own part
       base: [panda_link0]
       end_effector: [panda_link6, panda_link7, panda_hand]
@@ -61,7 +64,9 @@ def _read_urdf(path: str):
             text = f.read()
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read URDF {path}: {e}") from None
-    return parse_urdf(text, os.path.dirname(os.path.abspath(path)))
+    model = parse_urdf(text, os.path.dirname(os.path.abspath(path)))
+    model.source_path = os.path.abspath(path)
+    return model
 
 
 def _part_for(link: str, parts: dict[str, tuple[str, ...]]) -> str:
@@ -149,6 +154,9 @@ def robot_from_urdf_model(urdf, spec: dict | None = None) -> Robot:
         default_joint_values={str(k): float(v) for k, v in (spec.get("default_joint_values") or {}).items()},
         parts=parts,
         keypoint_set_builders=sets,
+        tool_links=tuple(spec.get("tool_links") or ()),
+        flange_link=spec.get("flange_link"),
+        home_joint_values=tuple(float(x) for x in spec["home_joint_values"]) if spec.get("home_joint_values") else None,
     )
 
 

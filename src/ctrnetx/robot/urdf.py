@@ -56,6 +56,7 @@ class URDFModel:
     links: dict[str, Link]
     joints: list[Joint]
     root: str
+    source_path: str | None = None  # the file it was read from, when there is one
 
 
 def _floats(text: str | None, n: int, default: float, what: str) -> np.ndarray:

@@ -5,6 +5,9 @@ base_link: panda_link0
 joints: [panda_joint1, panda_joint2, panda_joint3, panda_joint4, panda_joint5, panda_joint6, panda_joint7]
 default_joint_values:
   panda_finger_joint1: 0.04   # gripper half-opening (m); panda_finger_joint2 mimics it
+tool_links: [panda_hand, panda_leftfinger, panda_rightfinger]
+flange_link: panda_link8
+home_joint_values: [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
 parts:
   base: [panda_link0, panda_link1]
   arm: [panda_link2, panda_link3, panda_link4, panda_link5]

@@ -1,0 +1,162 @@
+"""Scene geometry for synthetic data: joint samples, smooth trajectories and camera placement
+for the three regimes (`full`, `partial`, `episode`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ctrnetx.geometry.intrinsics import Intrinsics
+from ctrnetx.geometry.se3 import inverse, look_at
+from ctrnetx.render.randomize import CameraConfig
+from ctrnetx.robot.model import Robot
+
+REGIMES = ("full", "partial", "episode")
+
+
+@dataclass
+class JointSamplingConfig:
+    p_near_home: float = 0.5  # Gaussian around the home pose, else uniform within the limits
+    home_std_rad: float = 0.7
+    limit_margin: float = 0.02  # fraction of each joint's range kept away from the limits
+    min_link_gap_m: float = 0.035  # self-collision proxy: surface points of links 3+ apart in the chain
+    min_height_m: float = 0.0  # points of links outside the base part stay above the floor
+
+
+def _limits(robot: Robot, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    lim = robot.joint_limits.copy()
+    lim = np.where(np.isfinite(lim), lim, np.array([-np.pi, np.pi]))
+    span = lim[:, 1] - lim[:, 0]
+    return lim[:, 0] + margin * span, lim[:, 1] - margin * span
+
+
+def _plausible(robot: Robot, q: np.ndarray, cfg: JointSamplingConfig) -> bool:
+    kps = robot.keypoint_set("surface")
+    pts = robot.keypoints(torch.as_tensor(q[None], dtype=torch.float64), "surface")[0].numpy()
+    link_idx = np.array([robot.link_index(ln) for ln in kps.links])
+    base_links = set(robot.parts.get("base", (robot.base_link,)))
+    upper = np.array([ln not in base_links for ln in kps.links])
+    if np.any(pts[upper, 2] < cfg.min_height_m):
+        return False
+    far_apart = np.abs(link_idx[:, None] - link_idx[None, :]) >= 3
+    d = np.linalg.norm(pts[:, None] - pts[None, :], axis=-1)
+    return not np.any(d[far_apart] < cfg.min_link_gap_m)
+
+
+def sample_joints(robot: Robot, rng: np.random.Generator, cfg: JointSamplingConfig, home: np.ndarray | None = None, tries: int = 50) -> np.ndarray:
+    """One plausible joint vector `(J,)` inside the limits (rejection-sampled)."""
+    lo, hi = _limits(robot, cfg.limit_margin)
+    home = np.clip(np.zeros(robot.num_joints) if home is None else home, lo, hi)
+    q = home
+    for _ in range(tries):
+        if rng.random() < cfg.p_near_home:
+            q = np.clip(home + rng.normal(0, cfg.home_std_rad, robot.num_joints), lo, hi)
+        else:
+            q = rng.uniform(lo, hi)
+        if _plausible(robot, q, cfg):
+            return q
+    return q
+
+
+def sample_trajectory(robot: Robot, rng: np.random.Generator, frames: int, cfg: JointSamplingConfig, home: np.ndarray | None = None) -> np.ndarray:
+    """A smooth joint trajectory `(T, J)`: plausible waypoints joined by cosine blends."""
+    lo, hi = _limits(robot, cfg.limit_margin)
+    n_way = max(2, min(6, frames // 15 + 2))
+    way = [sample_joints(robot, rng, cfg, home)]
+    for _ in range(n_way - 1):  # stay near the previous waypoint, as in a manipulation episode
+        local = JointSamplingConfig(**{**cfg.__dict__, "p_near_home": 1.0, "home_std_rad": 0.5})
+        way.append(sample_joints(robot, rng, local, way[-1]))
+    way = np.stack(way)
+    t = np.linspace(0, n_way - 1, frames)
+    i = np.minimum(t.astype(int), n_way - 2)
+    s = t - i
+    s = 0.5 - 0.5 * np.cos(np.pi * s)
+    return np.clip(way[i] * (1 - s)[:, None] + way[i + 1] * s[:, None], lo, hi)
+
+
+def sample_intrinsics(rng: np.random.Generator, width: int, height: int, cfg: CameraConfig) -> Intrinsics:
+    hfov = np.radians(rng.uniform(*cfg.hfov_deg))
+    fx = width / (2 * np.tan(hfov / 2))
+    fy = fx * (1 + rng.uniform(-cfg.aspect_jitter, cfg.aspect_jitter))
+    cx = (width - 1) / 2 + rng.uniform(-cfg.principal_jitter, cfg.principal_jitter) * width
+    cy = (height - 1) / 2 + rng.uniform(-cfg.principal_jitter, cfg.principal_jitter) * height
+    return Intrinsics(float(fx), float(fy), float(cx), float(cy), width, height)
+
+
+def _camera_pose(eye: np.ndarray, target: np.ndarray, rng: np.random.Generator, roll_deg: float) -> np.ndarray:
+    T_base_cam = look_at(torch.tensor(eye), torch.tensor(target), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).numpy()
+    roll = np.radians(rng.normal(0, roll_deg))
+    Rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
+    T_base_cam[:3, :3] = T_base_cam[:3, :3] @ Rz
+    return inverse(torch.tensor(T_base_cam)).numpy()
+
+
+def _project(T_cam_base: np.ndarray, intr: Intrinsics, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = pts @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
+    z = p[:, 2]
+    uv = np.stack([intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy], -1)
+    return uv, z
+
+
+def _inside(uv: np.ndarray, z: np.ndarray, intr: Intrinsics, margin: float) -> np.ndarray:
+    mx, my = margin * intr.width, margin * intr.height
+    return (z > 0.05) & (uv[:, 0] > mx - 0.5) & (uv[:, 0] < intr.width - 0.5 - mx) & (uv[:, 1] > my - 0.5) & (uv[:, 1] < intr.height - 0.5 - my)
+
+
+def camera_full(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Generator, fill: tuple[float, float] = (0.35, 0.9)) -> np.ndarray:
+    """`T_cam_base` that sees every point of `robot_points (N, 3)` (base frame), DREAM-like.
+
+    The distance is set so that the robot spans a random fraction `fill` of the image.
+    """
+    centre = 0.5 * (robot_points.min(0) + robot_points.max(0))
+    T = None
+    for attempt in range(60):
+        az = rng.uniform(-np.pi, np.pi)
+        el = np.radians(rng.uniform(-5, 50))
+        direction = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        target = centre + rng.normal(0, 0.05, 3)
+        want = rng.uniform(*fill)
+        dist = 1.5
+        for _ in range(3):  # the projected size scales roughly with 1 / distance
+            T = _camera_pose(target + dist * direction, target, rng, 0.0)
+            uv, z = _project(T, intr, robot_points)
+            if np.any(z <= 0.05):
+                dist *= 1.5
+                continue
+            span = max(np.ptp(uv[:, 0]) / intr.width, np.ptp(uv[:, 1]) / intr.height)
+            dist = float(np.clip(dist * span / want, 0.5, 6.0))
+        eye = target + dist * direction
+        if eye[2] < 0.05:
+            continue
+        T = _camera_pose(eye, target, rng, 4.0)
+        uv, z = _project(T, intr, robot_points)
+        if _inside(uv, z, intr, 0.03).all():
+            return T
+    return T
+
+
+def camera_partial(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Generator) -> np.ndarray:
+    """A close camera aimed at the workspace, as in manipulation datasets: parts leave the frame.
+
+    Aims at a random robot point, the gripper region or the table in front of the robot; a few
+    views see no robot at all.
+    """
+    for _ in range(60):
+        r = rng.random()
+        if r < 0.45:
+            target = robot_points[rng.integers(len(robot_points))] + rng.normal(0, 0.08, 3)
+        elif r < 0.9:
+            target = np.array([rng.uniform(0.25, 0.85), rng.uniform(-0.5, 0.5), rng.uniform(-0.05, 0.35)])
+        else:
+            target = robot_points.mean(0) + rng.normal(0, 0.5, 3)
+        dist = rng.uniform(0.35, 1.2)
+        az = rng.uniform(-np.pi, np.pi)
+        el = np.radians(rng.uniform(5, 75))
+        eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        if eye[2] < 0.05 or np.min(np.linalg.norm(robot_points - eye, axis=1)) < 0.2:
+            continue
+        return _camera_pose(eye, target, rng, 8.0)
+    return _camera_pose(eye, target, rng, 8.0)

@@ -1,0 +1,256 @@
+"""One synthetic sample: a randomised scene around the robot, rendered and labelled.
+
+Labels per keypoint set: pixel `uv (K, 2)`, camera depth (m), `in_frame` and `occluded` flags.
+Labels per part: visible pixels, the pixels the part would cover unoccluded and unclipped
+(`total_px`, from a wide low-resolution render), their ratio and a visible / not-visible label.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from ctrnetx.data.scenes import JointSamplingConfig, camera_full, camera_partial, sample_intrinsics
+from ctrnetx.geometry.intrinsics import Intrinsics
+from ctrnetx.render.randomize import Randomization, background_image, degrade_image, list_photos, procedural_image, random_color
+from ctrnetx.render.synthetic import BACKGROUND, Light, RenderSettings, SyntheticRenderer
+from ctrnetx.robot.model import Robot
+
+
+@dataclass
+class LabelConfig:
+    keypoint_sets: tuple[str, ...] = ("ctrnetx", "dream")
+    occlusion_tol_m: float = 0.012  # a keypoint is occluded when the surface in front is nearer by more
+    part_min_pixels: int = 40  # at 320x240; scaled with the image area
+    part_min_fraction: float = 0.04  # of the part's unoccluded, unclipped area
+    aux_scale: int = 6  # wide render: focal / aux_scale at half resolution (3x the field of view)
+
+
+@dataclass
+class SynthConfig:
+    regime: str = "full"
+    width: int = 320
+    height: int = 240
+    frames: int = 30  # per episode (regime "episode")
+    p_episode_partial: float = 0.6  # episode cameras: partial-style placement, else full view
+    joints: JointSamplingConfig = field(default_factory=JointSamplingConfig)
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    randomization: Randomization = field(default_factory=Randomization)
+    render: RenderSettings = field(default_factory=RenderSettings)
+
+
+@dataclass
+class Scene:
+    """Everything fixed within one episode: camera, lighting, background and appearance."""
+
+    intr: Intrinsics
+    T_cam_base: np.ndarray
+    light: Light
+    background: np.ndarray
+    tool_mode: str  # "original", "none" or "stand_in"
+    tool_opening: float
+    stand_in: list = field(default_factory=list)  # [(prop, T_flange_prop, rgba)]
+
+
+class SampleMaker:
+    """Builds and labels synthetic samples; one per worker process (it owns a pybullet client)."""
+
+    def __init__(self, robot: Robot, cfg: SynthConfig):
+        if robot.urdf.source_path is None:
+            raise ValueError("synthetic rendering needs a robot loaded from a URDF file")
+        self.robot = robot
+        self.cfg = cfg
+        self.renderer = SyntheticRenderer(robot, robot.urdf.source_path, cfg.render)
+        self.photos = list_photos(cfg.randomization.background.photo_dir)
+        self._tex_dir = tempfile.mkdtemp(prefix="ctrnetx-tex-")
+        tex_rng = np.random.default_rng(12345)
+        self.textures = []
+        for k in range(cfg.randomization.background.num_textures):
+            path = os.path.join(self._tex_dir, f"tex{k:02d}.png")
+            cv2.imwrite(path, procedural_image(tex_rng, 128, 128)[..., ::-1])
+            self.textures.append(path)
+        self._tool_joints = [j.name for j in robot.urdf.joints if j.type == "prismatic" and j.child in robot.tool_links and j.mimic is None]
+
+    # ------------------------------------------------------------------ scene
+    def _robot_points(self, q: np.ndarray) -> np.ndarray:
+        return self.robot.keypoints(torch.as_tensor(q[None], dtype=torch.float64), "links")[0].numpy()
+
+    def new_scene(self, rng: np.random.Generator, q_ref: np.ndarray, regime: str) -> Scene:
+        cfg, rz = self.cfg, self.cfg.randomization
+        intr = sample_intrinsics(rng, cfg.width, cfg.height, rz.camera)
+        pts = self._robot_points(q_ref)
+        T = camera_full(pts, intr, rng) if regime == "full" else camera_partial(pts, intr, rng)
+        lc = rz.lighting
+        az, el = rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.4)
+        light = Light(
+            direction=(float(np.cos(el) * np.cos(az)), float(np.cos(el) * np.sin(az)), float(np.sin(el))),
+            color=tuple(float(x) for x in np.clip(1 + rng.uniform(-lc.color_jitter, lc.color_jitter, 3), 0.3, 1.5)),
+            distance=float(rng.uniform(*lc.distance)),
+            ambient=float(rng.uniform(*lc.ambient)),
+            diffuse=float(rng.uniform(*lc.diffuse)),
+            specular=float(rng.uniform(*lc.specular)),
+            shadow=bool(rng.random() < lc.p_shadow),
+        )
+        bg = background_image(rng, cfg.width, cfg.height, self.photos, rz.background)
+        self._randomise_robot(rng)
+        scene = Scene(intr, T, light, bg, "original", float(rng.uniform(*rz.appearance.tool_opening)))
+        self._randomise_tool(rng, scene)
+        self._place_clutter(rng, scene, pts)
+        return scene
+
+    def reframe(self, rng: np.random.Generator, scene: Scene, q_ref: np.ndarray, regime: str) -> Scene:
+        """The same scene seen by a newly drawn camera (intrinsics and pose)."""
+        intr = sample_intrinsics(rng, self.cfg.width, self.cfg.height, self.cfg.randomization.camera)
+        pts = self._robot_points(q_ref)
+        T = camera_full(pts, intr, rng) if regime == "full" else camera_partial(pts, intr, rng)
+        bg = background_image(rng, self.cfg.width, self.cfg.height, self.photos, self.cfg.randomization.background)
+        return Scene(intr, T, scene.light, bg, scene.tool_mode, scene.tool_opening, scene.stand_in)
+
+    def _randomise_robot(self, rng: np.random.Generator) -> None:
+        ap = self.cfg.randomization.appearance
+        r = self.renderer
+        r.reset_appearance()
+        original = rng.random() < ap.p_original_colors
+        palette = [random_color(rng) for _ in range(3)]
+        for link in self.robot.link_names:
+            if not self.robot.meshes(link):
+                continue
+            if original:
+                rgba = (*np.clip(1 - rng.uniform(0, ap.tint, 3), 0, 1), 1.0)
+            else:  # robots are mostly one or two colours: draw from a small palette
+                rgba = (*palette[int(rng.integers(len(palette)))], 1.0)
+            tex = self.textures[int(rng.integers(len(self.textures)))] if rng.random() < ap.p_textured_link else None
+            r.set_link_appearance(link, rgba=rgba, texture=tex)
+
+    def _randomise_tool(self, rng: np.random.Generator, scene: Scene) -> None:
+        ap = self.cfg.randomization.appearance
+        if not self.robot.tool_links:
+            return
+        u = rng.random()
+        if u < ap.p_hide_tool:
+            scene.tool_mode = "none"
+        elif u < ap.p_hide_tool + ap.p_stand_in_tool and self.robot.flange_link:
+            scene.tool_mode = "stand_in"
+        for link in self.robot.tool_links:
+            if scene.tool_mode != "original":
+                self.renderer.set_link_appearance(link, hidden=True)
+        if scene.tool_mode == "stand_in":
+            color = (*random_color(rng), 1.0)
+            body_h = rng.uniform(0.03, 0.09)
+            body = (rng.uniform(0.025, 0.06), rng.uniform(0.025, 0.06), body_h / 2)
+            finger_len = rng.uniform(0.02, 0.07)
+            specs = [(body, np.array([0, 0, body_h / 2]))]
+            gap = rng.uniform(0.0, 0.045)
+            fw = (rng.uniform(0.006, 0.015), rng.uniform(0.008, 0.02), finger_len / 2)
+            for sgn in (-1, 1):
+                specs.append((fw, np.array([0, sgn * (gap + fw[0]), body_h + finger_len / 2])))
+            for prop, (half, offset) in zip(self.renderer.tool_parts, specs):
+                self.renderer.scale_prop(prop, half)
+                T = np.eye(4)
+                T[:3, 3] = offset
+                scene.stand_in.append((prop, T, color if rng.random() < 0.7 else (*random_color(rng), 1.0)))
+
+    def _place_clutter(self, rng: np.random.Generator, scene: Scene, robot_pts: np.ndarray) -> None:
+        cl = self.cfg.randomization.clutter
+        r = self.renderer
+        r.hide_all_props()
+        if rng.random() < cl.p_table:
+            T = np.eye(4)
+            T[:3, 3] = [rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(*cl.table_height_m) - 0.005]
+            tex = self.textures[int(rng.integers(len(self.textures)))] if rng.random() < 0.6 else None
+            r.place_prop(r.table, T, (*random_color(rng), 1.0), tex)
+        T_base_cam = np.linalg.inv(scene.T_cam_base)
+        eye = T_base_cam[:3, 3]
+        n = int(rng.integers(cl.num_distractors[0], cl.num_distractors[1] + 1))
+        for k, prop in enumerate(r.props[:n]):
+            half = rng.uniform(*cl.size_m, 3) / 2
+            r.scale_prop(prop, half)
+            T = np.eye(4)
+            from scipy.spatial.transform import Rotation
+
+            T[:3, :3] = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
+            if k == 0 and rng.random() < cl.p_occluder:
+                target = robot_pts[rng.integers(len(robot_pts))]
+                T[:3, 3] = eye + rng.uniform(0.3, 0.8) * (target - eye) + rng.normal(0, 0.03, 3)
+            else:
+                T[:3, 3] = [rng.uniform(-0.2, 1.0), rng.uniform(-0.8, 0.8), rng.uniform(0.0, 0.4)]
+            if np.min(np.linalg.norm(robot_pts - T[:3, 3], axis=1)) < 0.08 + half.max():
+                continue  # do not put objects inside the robot
+            tex = self.textures[int(rng.integers(len(self.textures)))] if rng.random() < 0.4 else None
+            r.place_prop(prop, T, (*random_color(rng), 1.0), tex)
+
+    # ------------------------------------------------------------------ one frame
+    def render_frame(self, rng: np.random.Generator, scene: Scene, q: np.ndarray) -> dict:
+        """Render and label the robot at joints `q (J,)` in `scene`. Returns image, seg and labels."""
+        cfg = self.cfg
+        extra = {name: scene.tool_opening for name in self._tool_joints}
+        self.renderer.set_joints(q, extra)
+        T_base_link = self.robot.forward_kinematics(torch.as_tensor(q[None], dtype=torch.float64), extra)
+        if scene.stand_in:
+            T_flange = T_base_link[0, self.robot.link_index(self.robot.flange_link)].numpy()
+            for prop, T_fp, rgba in scene.stand_in:
+                self.renderer.attach_tool_part(prop, T_flange @ T_fp, self.robot.flange_link, rgba)
+        total_px = self._part_areas(scene)
+        out = self.renderer.render(scene.intr, scene.T_cam_base, scene.light)
+        rgb = np.where((out.seg == BACKGROUND)[..., None], scene.background, out.rgb)
+        rgb = degrade_image(rgb, rng, cfg.randomization.image)
+        labels = {"keypoints": {}, "parts": {}}
+        for set_name in cfg.labels.keypoint_sets:
+            labels["keypoints"][set_name] = self._keypoint_labels(set_name, T_base_link, scene, out.depth)
+        scale = (cfg.width * cfg.height) / (320 * 240)
+        for part, links in self.robot.parts.items():
+            idx = [self.robot.link_index(ln) for ln in links]
+            visible = int(np.isin(out.seg, idx).sum())
+            total = max(float(total_px.get(part, 0.0)), float(visible))
+            frac = visible / total if total > 0 else 0.0
+            labels["parts"][part] = {
+                "visible_px": visible,
+                "total_px": round(total, 1),
+                "fraction": round(frac, 4),
+                "visible": bool(visible >= cfg.labels.part_min_pixels * scale and frac >= cfg.labels.part_min_fraction),
+            }
+        return {"rgb": rgb, "seg": out.seg, "labels": labels, "extra_joints": extra}
+
+    def _part_areas(self, scene: Scene) -> dict[str, float]:
+        """Pixels each part would cover with no occluders and no image border (wide render)."""
+        lc = self.cfg.labels
+        intr = scene.intr
+        W, H = max(8, intr.width // 2), max(8, intr.height // 2)
+        s = lc.aux_scale
+        aux = Intrinsics(intr.fx / s, intr.fy / s, W / 2 - 0.5 + (intr.cx - intr.width / 2 + 0.5) / s, H / 2 - 0.5 + (intr.cy - intr.height / 2 + 0.5) / s, W, H)
+        saved = self.renderer.stash_props()
+        seg = self.renderer.render(aux, scene.T_cam_base, rgb=False).seg
+        self.renderer.restore_props(saved)
+        px_area = (intr.fx / aux.fx) * (intr.fy / aux.fy)
+        return {part: float(np.isin(seg, [self.robot.link_index(ln) for ln in links]).sum() * px_area) for part, links in self.robot.parts.items()}
+
+    def _keypoint_labels(self, set_name: str, T_base_link: torch.Tensor, scene: Scene, depth: np.ndarray) -> dict:
+        kp = self.robot.keypoints(None, set_name, T_base_link=T_base_link)[0].numpy()
+        T = scene.T_cam_base
+        p = kp @ T[:3, :3].T + T[:3, 3]
+        z = p[:, 2]
+        intr = scene.intr
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy], -1)
+        in_frame = (z > 1e-3) & (uv[:, 0] >= -0.5) & (uv[:, 0] < intr.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < intr.height - 0.5)
+        occluded = np.zeros(len(kp), dtype=bool)
+        for i in np.nonzero(in_frame)[0]:
+            u = int(np.clip(np.rint(uv[i, 0]), 0, intr.width - 1))
+            v = int(np.clip(np.rint(uv[i, 1]), 0, intr.height - 1))
+            occluded[i] = depth[v, u] < z[i] - self.cfg.labels.occlusion_tol_m
+        uv = np.where(np.isfinite(uv), uv, -1e6)
+        return {
+            "uv": np.round(uv, 4).tolist(),
+            "depth_m": np.round(z, 5).tolist(),
+            "xyz_base": np.round(kp, 6).tolist(),
+            "in_frame": in_frame.tolist(),
+            "occluded": occluded.tolist(),
+        }
+
+    def close(self) -> None:
+        self.renderer.close()

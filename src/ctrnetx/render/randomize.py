@@ -1,0 +1,230 @@
+"""Domain randomisation: appearance, lighting, backgrounds, clutter and image degradations.
+
+Every knob lives in a dataclass with defaults chosen to cover real cameras and labs; `sample_*`
+functions draw one setting from a `numpy.random.Generator`, so a seed fixes everything.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+Range = tuple[float, float]
+
+
+@dataclass
+class AppearanceConfig:
+    p_original_colors: float = 0.45  # keep the mesh materials (tinted); else random colours per link
+    tint: float = 0.25  # max per-channel tint of the original colours
+    p_textured_link: float = 0.15  # chance per link of a procedural texture
+    p_hide_tool: float = 0.15  # robot without its gripper
+    p_stand_in_tool: float = 0.35  # gripper replaced by random boxes / cylinders (other grippers)
+    tool_opening: Range = (0.0, 0.04)  # value of the tool's joints (m), e.g. Panda finger opening
+
+
+@dataclass
+class LightingConfig:
+    ambient: Range = (0.25, 0.85)
+    diffuse: Range = (0.1, 0.75)
+    specular: Range = (0.0, 0.5)
+    color_jitter: float = 0.25
+    p_shadow: float = 0.3
+    distance: Range = (1.5, 5.0)
+
+
+@dataclass
+class BackgroundConfig:
+    photo_dir: str | None = None  # a folder of the user's own photos; used with probability p_photo
+    p_photo: float = 0.7
+    p_builtin_photo: float = 0.35  # real photos shipped with scikit-image, when no folder is given
+    num_textures: int = 24  # procedural texture pool per worker (tables, props, links)
+
+
+@dataclass
+class ClutterConfig:
+    p_table: float = 0.75
+    table_height_m: Range = (-0.02, 0.0)
+    num_distractors: tuple[int, int] = (0, 6)
+    p_occluder: float = 0.35  # chance that one distractor is put between camera and robot
+    size_m: Range = (0.02, 0.15)
+
+
+@dataclass
+class ImageConfig:
+    brightness: float = 0.3
+    contrast: float = 0.3
+    saturation: float = 0.4
+    hue_deg: float = 8.0
+    p_blur: float = 0.35
+    blur_sigma_px: Range = (0.3, 1.6)
+    p_motion_blur: float = 0.1
+    noise_std: Range = (0.0, 8.0)
+    p_jpeg: float = 0.6
+    jpeg_quality: tuple[int, int] = (35, 95)
+
+
+@dataclass
+class CameraConfig:
+    hfov_deg: Range = (45.0, 95.0)
+    aspect_jitter: float = 0.01  # fy / fx - 1
+    principal_jitter: float = 0.04  # fraction of the image size
+
+
+@dataclass
+class Randomization:
+    appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
+    lighting: LightingConfig = field(default_factory=LightingConfig)
+    background: BackgroundConfig = field(default_factory=BackgroundConfig)
+    clutter: ClutterConfig = field(default_factory=ClutterConfig)
+    image: ImageConfig = field(default_factory=ImageConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+
+def _u(rng: np.random.Generator, r: Range) -> float:
+    return float(rng.uniform(r[0], r[1]))
+
+
+def random_color(rng: np.random.Generator) -> np.ndarray:
+    """An RGB colour in [0, 1] biased towards the greys, whites and dark tones of robots and labs."""
+    kind = rng.random()
+    if kind < 0.4:
+        g = rng.uniform(0.05, 1.0)
+        return np.clip(g + rng.normal(0, 0.04, 3), 0, 1)
+    hsv = np.uint8([[[rng.integers(0, 180), rng.integers(30, 255), rng.integers(40, 255)]]])
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0
+
+
+# ---------------------------------------------------------------------- procedural images
+def _smooth_noise(rng: np.random.Generator, h: int, w: int, scale: int) -> np.ndarray:
+    small = rng.random((max(2, h // scale), max(2, w // scale), 3)).astype(np.float32)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+
+
+def procedural_image(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A cluttered random image `(H, W, 3)` uint8: noise layers, gradients, shapes, stripes, lines."""
+    h, w = height, width
+    base = random_color(rng).astype(np.float32)
+    img = np.ones((h, w, 3), np.float32) * base
+    kind = rng.random()
+    if kind < 0.35:
+        for scale in rng.choice([4, 8, 16, 32, 64], size=2, replace=False):
+            img = 0.55 * img + 0.45 * _smooth_noise(rng, h, w, int(scale)) * random_color(rng)[None, None] * 1.5
+    elif kind < 0.55:
+        gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+        ang = rng.uniform(0, np.pi)
+        t = (np.cos(ang) * gx + np.sin(ang) * gy) / max(h, w)
+        img = img * (1 - t[..., None]) + random_color(rng)[None, None] * t[..., None]
+    elif kind < 0.7:
+        period = rng.integers(4, 40)
+        gy, gx = np.mgrid[0:h, 0:w]
+        ang = rng.uniform(0, np.pi)
+        stripes = ((np.cos(ang) * gx + np.sin(ang) * gy) // period) % 2
+        if rng.random() < 0.5:
+            stripes = ((gx // period) + (gy // period)) % 2
+        img = np.where(stripes[..., None] > 0, img, random_color(rng)[None, None]).astype(np.float32)
+    img = np.clip(img, 0, 1)
+    out = (img * 255).astype(np.uint8)
+    for _ in range(int(rng.integers(0, 25))):  # clutter
+        color = tuple(int(c) for c in (random_color(rng) * 255))
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+        s = int(rng.integers(3, max(4, max(h, w) // 3)))
+        shape = rng.random()
+        if shape < 0.4:
+            cv2.rectangle(out, (x, y), (x + s, y + int(s * rng.uniform(0.3, 2))), color, -1)
+        elif shape < 0.7:
+            cv2.ellipse(out, (x, y), (s // 2, max(1, int(s * rng.uniform(0.2, 1)) // 2)), float(rng.uniform(0, 180)), 0, 360, color, -1)
+        elif shape < 0.9:
+            cv2.line(out, (x, y), (int(rng.integers(0, w)), int(rng.integers(0, h))), color, int(rng.integers(1, 6)))
+        else:
+            pts = rng.integers(0, [w, h], size=(int(rng.integers(3, 7)), 2)).astype(np.int32)
+            cv2.fillPoly(out, [pts], color)
+    if rng.random() < 0.5:
+        out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(0.5, 3.0)))
+    return out
+
+
+# Real photographs that ship inside the scikit-image wheel (indoor scenes, textures, objects).
+BUILTIN_PHOTO_NAMES = (
+    "astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "coins.png", "grass.png",
+    "gravel.png", "motorcycle_left.png", "motorcycle_right.png", "rocket.jpg", "page.png",
+    "clock_motion.png", "text.png", "hubble_deep_field.jpg", "color.png",
+)
+
+
+def builtin_photos() -> list[str]:
+    """Paths of the real photos bundled with scikit-image (empty when it is not installed)."""
+    try:
+        import skimage
+    except ImportError:
+        return []
+    folder = os.path.join(os.path.dirname(skimage.__file__), "data")
+    return [os.path.join(folder, n) for n in BUILTIN_PHOTO_NAMES if os.path.exists(os.path.join(folder, n))]
+
+
+def list_photos(folder: str | None) -> list[str]:
+    """Image files in a folder (sorted); the built-in photos when `folder` is None."""
+    if not folder:
+        return builtin_photos()
+    exts = (".jpg", ".jpeg", ".png", ".bmp")
+    return sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.lower().endswith(exts))
+
+
+def background_image(rng: np.random.Generator, width: int, height: int, photos: list[str], cfg: BackgroundConfig) -> np.ndarray:
+    """A background `(H, W, 3)` uint8: a random crop of a user photo, else a procedural image."""
+    p = cfg.p_photo if cfg.photo_dir else cfg.p_builtin_photo
+    if photos and rng.random() < p:
+        img = cv2.imread(photos[int(rng.integers(len(photos)))], cv2.IMREAD_COLOR)
+        if img is not None and rng.random() < 0.5:  # recolour: grey photos and colour casts
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+            img[..., 0] = (img[..., 0].astype(np.int16) + int(rng.integers(0, 180))) % 180
+            img = cv2.cvtColor(img, cv2.COLOR_HSV2BGR)
+        if img is not None:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            h, w = img.shape[:2]
+            s = rng.uniform(0.4, 1.0)
+            ch, cw = max(8, int(h * s)), max(8, int(min(w, h * s * width / height)))
+            y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, max(1, w - cw + 1)))
+            crop = img[y : y + ch, x : x + cw]
+            if rng.random() < 0.5:
+                crop = crop[:, ::-1]
+            return cv2.resize(np.ascontiguousarray(crop), (width, height), interpolation=cv2.INTER_AREA)
+    return procedural_image(rng, width, height)
+
+
+# ---------------------------------------------------------------------- image degradations
+def degrade_image(rgb: np.ndarray, rng: np.random.Generator, cfg: ImageConfig) -> np.ndarray:
+    """Colour jitter, blur, sensor noise and JPEG artefacts on an `(H, W, 3)` uint8 image."""
+    img = rgb.astype(np.float32) / 255.0
+    img = img * (1 + rng.uniform(-cfg.brightness, cfg.brightness))
+    mean = img.mean()
+    img = (img - mean) * (1 + rng.uniform(-cfg.contrast, cfg.contrast)) + mean
+    gray = img.mean(-1, keepdims=True)
+    img = gray + (img - gray) * (1 + rng.uniform(-cfg.saturation, cfg.saturation))
+    img = img * (1 + rng.normal(0, 0.04, 3)).astype(np.float32)  # white balance
+    img = np.clip(img, 0, 1)
+    if cfg.hue_deg > 0:
+        hsv = cv2.cvtColor((img * 255).astype(np.uint8), cv2.COLOR_RGB2HSV).astype(np.int16)
+        hsv[..., 0] = (hsv[..., 0] + int(rng.uniform(-cfg.hue_deg, cfg.hue_deg) / 2)) % 180
+        img = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32) / 255.0
+    if rng.random() < cfg.p_blur:
+        img = cv2.GaussianBlur(img, (0, 0), _u(rng, cfg.blur_sigma_px))
+    if rng.random() < cfg.p_motion_blur:
+        k = int(rng.integers(3, 9))
+        kernel = np.zeros((k, k), np.float32)
+        kernel[k // 2] = 1.0 / k
+        M = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
+        kernel = cv2.warpAffine(kernel, M, (k, k))
+        img = cv2.filter2D(img, -1, kernel / max(kernel.sum(), 1e-6))
+    std = _u(rng, cfg.noise_std) / 255.0
+    if std > 0:
+        img = img + rng.normal(0, std, img.shape).astype(np.float32)
+    out = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    if rng.random() < cfg.p_jpeg:
+        q = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
+        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
+        if ok:
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+    return out
