@@ -5,6 +5,7 @@ Errors in the user's input (`InputError`) print one line and exit with code 2.
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Optional
@@ -72,6 +73,38 @@ def synth(
     typer.echo(f"dataset ready: {out}")
     if preview:
         typer.echo(f"preview: {write_preview(str(out), str(out / 'preview.png'))}")
+
+
+train_app = typer.Typer(no_args_is_help=True, help="Train models: keypoints (synthetic pre-training), visibility (few-shot).")
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("keypoints")
+def train_keypoints_cmd(
+    data: list[Path] = typer.Option(..., help="Synthetic dataset folder(s) from `ctrnetx synth` (repeat the option)."),
+    out: Path = typer.Option(..., help="Run folder: config, checkpoints, metrics (re-run to resume)."),
+    robot: str = typer.Option("panda", help="Robot name, spec .yaml or .urdf."),
+    keypoint_set: str = typer.Option("ctrnetx", help="Keypoint set to learn."),
+    steps: int = typer.Option(4000, help="Optimiser steps."),
+    batch_size: int = typer.Option(8, help="Frames per step."),
+    size: str = typer.Option("256x192", help="Network input size WxH."),
+    lr: float = typer.Option(1.5e-3, help="Peak learning rate (cosine schedule)."),
+    random_init: bool = typer.Option(False, help="Start from random weights instead of ImageNet."),
+    bf16: bool = typer.Option(False, help="bf16 autocast (faster only on CPUs with bf16 units)."),
+    val_every: int = typer.Option(500, help="Validate every N steps."),
+    seed: int = typer.Option(0, help="Random seed."),
+) -> None:
+    """Pre-train the keypoint network on synthetic frames (resumable)."""
+    from ctrnetx.train.keypoints import TrainKeypointsConfig, train_keypoints
+
+    width, height = parse_size(size)
+    cfg = TrainKeypointsConfig(
+        data=[str(d) for d in data], out=str(out), robot=robot, keypoint_set=keypoint_set, steps=steps, batch_size=batch_size,
+        input_width=width, input_height=height, lr=lr, pretrained=not random_init, bf16=bf16, val_every=val_every, seed=seed,
+    )
+    metrics = train_keypoints(cfg)
+    typer.echo(json.dumps(metrics, indent=1))
+    typer.echo(f"model: {out / 'best.safetensors'}")
 
 
 def parse_size(size: str) -> tuple[int, int]:

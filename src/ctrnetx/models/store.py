@@ -1,0 +1,69 @@
+"""Saving and loading keypoint models: safetensors weights with the network config in the
+file's metadata (so one file is a complete model), plus the shipped default models."""
+
+from __future__ import annotations
+
+import json
+import os
+from importlib import resources
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from ctrnetx.errors import InputError
+from ctrnetx.models.keypoint_net import KeypointNet, KeypointNetConfig
+
+DEFAULT_MODELS = {"panda": "panda_keypoints.safetensors"}
+
+
+def save_model(model: KeypointNet, path: str, extra_metadata: dict | None = None) -> None:
+    """Write weights (float32) and config atomically to `path` (.safetensors)."""
+    state = {k: v.detach().contiguous().float() if v.is_floating_point() else v.contiguous() for k, v in model.state_dict().items()}
+    meta = {"config": model.cfg.to_json(), **{k: json.dumps(v) for k, v in (extra_metadata or {}).items()}}
+    tmp = path + ".tmp"
+    save_file(state, tmp, metadata=meta)
+    os.replace(tmp, path)
+
+
+def default_model_path(robot: str = "panda") -> str:
+    if robot not in DEFAULT_MODELS:
+        raise InputError(f"no built-in model for robot '{robot}'; train one with `ctrnetx train keypoints` and pass --model")
+    path = str(resources.files("ctrnetx.models") / "weights" / DEFAULT_MODELS[robot])
+    if not os.path.exists(path):
+        raise InputError(f"the built-in model file is missing ({path}); reinstall ctrnetx or pass --model")
+    return path
+
+
+def load_model(path: str | None = None, robot: str = "panda") -> KeypointNet:
+    """Load a keypoint model (eval mode). `path=None` loads the built-in model for `robot`."""
+    path = path or default_model_path(robot)
+    if not os.path.exists(path):
+        raise InputError(f"model file not found: {path}")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(path, "pt") as f:
+            meta = f.metadata() or {}
+        state = load_file(path)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise InputError(f"cannot read model {path}: {e}; it must be a .safetensors file written by ctrnetx") from None
+    if "config" not in meta:
+        raise InputError(f"{path} has no ctrnetx config in its metadata; was it written by `ctrnetx train keypoints`?")
+    cfg = KeypointNetConfig.from_dict(json.loads(meta["config"]))
+    model = KeypointNet(cfg, pretrained=False)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise InputError(f"model {path} does not match the network (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.eval()
+    return model
+
+
+def model_metadata(path: str) -> dict:
+    from safetensors import safe_open
+
+    with safe_open(path, "pt") as f:
+        meta = f.metadata() or {}
+    return {k: json.loads(v) for k, v in meta.items()}
+
+
+__all__ = ["default_model_path", "load_model", "model_metadata", "save_model"]

@@ -1,0 +1,226 @@
+"""Pre-training the keypoint network on synthetic frames (`ctrnetx train keypoints`).
+
+Loss per frame: heatmap MSE (visible keypoints weight 1; occluded in-frame ones `occluded_weight`
+with the same Gaussian target; out-of-frame ones weight 1 with an all-zero target, so they learn
+"no peak"), binary cross-entropy on the robot mask and on the part-visibility labels.
+
+Writes to OUT: `config.json` (resolved settings), `checkpoint.pt` (model, optimiser, step; for
+resume), `model.safetensors` (latest weights) and `best.safetensors` (best validation), and
+`metrics.jsonl`. Re-running the same command resumes from `checkpoint.pt`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from ctrnetx.codecs.heatmap import HeatmapCodec
+from ctrnetx.data.augment import AugmentConfig
+from ctrnetx.data.frames import FrameDataset, list_frames
+from ctrnetx.data.io import write_json
+from ctrnetx.errors import InputError
+from ctrnetx.models.keypoint_net import KeypointNet, KeypointNetConfig
+from ctrnetx.models.store import save_model
+from ctrnetx.robot.spec import load_robot
+
+
+@dataclass
+class TrainKeypointsConfig:
+    data: list[str]
+    out: str
+    robot: str = "panda"
+    keypoint_set: str = "ctrnetx"
+    input_width: int = 256
+    input_height: int = 192
+    sigma_px: float = 3.0
+    batch_size: int = 8
+    steps: int = 4000
+    lr: float = 1.5e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 150
+    heatmap_weight: float = 200.0
+    mask_weight: float = 0.5
+    part_weight: float = 0.2
+    occluded_weight: float = 0.3
+    val_frames: int = 300
+    val_every: int = 500
+    checkpoint_every: int = 100
+    pretrained: bool = True
+    bf16: bool = False  # bf16 autocast; measured slower than fp32 for depthwise convolutions on AVX2 CPUs
+    loader_workers: int = 1
+    seed: int = 0
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+def _collate(batch: list[dict]) -> dict:
+    return {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
+
+
+def keypoint_loss(out, batch: dict, codec: HeatmapCodec, cfg: TrainKeypointsConfig) -> tuple[torch.Tensor, dict]:
+    hm = out.heatmaps.float()
+    h, w = hm.shape[-2:]
+    target = codec.encode(batch["uv"], batch["in_frame"], (w, h))
+    per_kp = ((hm - target) ** 2).mean((-2, -1))  # (B, K)
+    l_hm = (per_kp * batch["weight"]).sum(1).mean() * cfg.heatmap_weight
+    mask_t = F.interpolate(batch["mask"], size=(h, w), mode="area")
+    l_mask = F.binary_cross_entropy_with_logits(out.mask_logits.float(), mask_t)
+    l_part = F.binary_cross_entropy_with_logits(out.part_logits.float(), batch["parts"])
+    total = l_hm + cfg.mask_weight * l_mask + cfg.part_weight * l_part
+    return total, {"heatmap": l_hm.item(), "mask": l_mask.item(), "part": l_part.item()}
+
+
+@torch.no_grad()
+def validate(model: KeypointNet, loader, codec: HeatmapCodec) -> dict:
+    """Median pixel error and PCK@2/5 px (original-image pixels) on visible keypoints, per decoder;
+    mask IoU and part accuracy."""
+    model.eval()
+    errs = {m: [] for m in ("argmax", "soft_argmax", "dark")}
+    inter = union = 0.0
+    part_ok, part_n = 0.0, 0
+    for batch in loader:
+        out = model(batch["image"].contiguous(memory_format=torch.channels_last))
+        vis = batch["visible"]
+        scale = batch["scale"][:, None, :]
+        for m in errs:
+            uv, _ = codec.decode(out.heatmaps, m)
+            e = ((uv - batch["uv"]) / scale).norm(dim=-1)
+            errs[m].append(e[vis])
+        h, w = out.mask_logits.shape[-2:]
+        mt = F.interpolate(batch["mask"], size=(h, w), mode="area") > 0.5
+        mp = out.mask_logits > 0
+        inter += (mt & mp).sum().item()
+        union += (mt | mp).sum().item()
+        part_ok += ((out.part_logits > 0).float() == batch["parts"]).float().sum().item()
+        part_n += batch["parts"].numel()
+    model.train()
+    res = {}
+    for m, lst in errs.items():
+        e = torch.cat(lst) if lst else torch.zeros(0)
+        res[m] = {
+            "median_px": float(e.median()) if len(e) else float("nan"),
+            "mean_px": float(e.mean()) if len(e) else float("nan"),
+            "pck2": float((e < 2).float().mean()) if len(e) else float("nan"),
+            "pck5": float((e < 5).float().mean()) if len(e) else float("nan"),
+            "n": int(len(e)),
+        }
+    res["mask_iou"] = inter / max(union, 1.0)
+    res["part_accuracy"] = part_ok / max(part_n, 1)
+    return res
+
+
+def _lr(step: int, cfg: TrainKeypointsConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+def _config_dict(cfg: TrainKeypointsConfig) -> dict:
+    return json.loads(json.dumps(asdict(cfg)))
+
+
+def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
+    """Train (or resume) and return the last validation metrics."""
+    torch.manual_seed(cfg.seed)
+    robot = load_robot(cfg.robot)
+    kps = robot.keypoint_set(cfg.keypoint_set)
+    files = list_frames(cfg.data)
+    files = [f for f in files if not f.endswith("ground_truth.json")]
+    if len(files) < 20:
+        raise InputError(f"only {len(files)} frames found in {cfg.data}; generate more with `ctrnetx synth`")
+    rng = np.random.default_rng(cfg.seed)
+    order = rng.permutation(len(files))
+    n_val = min(cfg.val_frames, len(files) // 10)
+    val_files = [files[i] for i in order[:n_val]]
+    train_files = [files[i] for i in order[n_val:]]
+    net_cfg = KeypointNetConfig(
+        robot=cfg.robot, keypoint_set=cfg.keypoint_set, keypoint_names=list(kps.names), part_names=list(robot.part_names),
+        input_width=cfg.input_width, input_height=cfg.input_height, sigma_px=cfg.sigma_px,
+    )
+    codec = HeatmapCodec(net_cfg.stride, cfg.sigma_px)
+    os.makedirs(cfg.out, exist_ok=True)
+    cfg_path = os.path.join(cfg.out, "config.json")
+    ckpt_path = os.path.join(cfg.out, "checkpoint.pt")
+    if os.path.exists(cfg_path):
+        with open(cfg_path) as f:
+            old = json.load(f)
+        mine = _config_dict(cfg)
+        if {k: v for k, v in old.items() if k != "steps"} != {k: v for k, v in mine.items() if k != "steps"}:
+            raise InputError(f"{cfg.out} holds a run with other settings; use a new --out folder or the same options")
+    write_json(cfg_path, _config_dict(cfg))
+    model = KeypointNet(net_cfg, pretrained=cfg.pretrained).to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step, best = 0, float("inf")
+    if os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step, best = int(ck["step"]), float(ck["best"])
+    train_ds = FrameDataset(train_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), cfg.augment, cfg.seed, cfg.occluded_weight)
+    val_ds = FrameDataset(val_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), None)
+    val_loader = torch.utils.data.DataLoader(val_ds, batch_size=16, collate_fn=_collate)
+    metrics_path = os.path.join(cfg.out, "metrics.jsonl")
+    bar = tqdm(total=cfg.steps, initial=step, desc="train keypoints", unit="step", disable=not progress)
+    last_val: dict = {}
+    t0 = time.time()
+    model.train()
+    while step < cfg.steps:
+        train_ds.epoch = step // max(1, len(train_ds) // cfg.batch_size)
+        gen = torch.Generator().manual_seed(cfg.seed * 1000 + train_ds.epoch)
+        loader = torch.utils.data.DataLoader(
+            train_ds, batch_size=cfg.batch_size, shuffle=True, generator=gen, drop_last=True, collate_fn=_collate,
+            num_workers=cfg.loader_workers, persistent_workers=False,
+        )
+        skip = step % max(1, len(train_ds) // cfg.batch_size)
+        for b_idx, batch in enumerate(loader):
+            if b_idx < skip:
+                continue
+            if step >= cfg.steps:
+                break
+            for g in opt.param_groups:
+                g["lr"] = _lr(step, cfg)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                out = model(batch["image"].contiguous(memory_format=torch.channels_last))
+            loss, parts = keypoint_loss(out, batch, codec, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.4f}", hm=f"{parts['heatmap']:.4f}")
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                _save_checkpoint(ckpt_path, model, opt, step, best)
+                save_model(model, os.path.join(cfg.out, "model.safetensors"), {"step": step})
+            if step % cfg.val_every == 0 or step == cfg.steps:
+                last_val = validate(model, val_loader, codec)
+                score = last_val["dark"]["median_px"]
+                rec = {"step": step, "loss": loss.item(), **parts, "val": last_val, "elapsed_s": round(time.time() - t0, 1)}
+                with open(metrics_path, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+                if score < best:
+                    best = score
+                    save_model(model, os.path.join(cfg.out, "best.safetensors"), {"step": step, "val": last_val})
+                _save_checkpoint(ckpt_path, model, opt, step, best)
+                bar.write(f"step {step}: DARK median {score:.2f} px, PCK@5 {last_val['dark']['pck5']:.3f}, mask IoU {last_val['mask_iou']:.3f}, parts {last_val['part_accuracy']:.3f}")
+    bar.close()
+    return last_val
+
+
+def _save_checkpoint(path: str, model, opt, step: int, best: float) -> None:
+    tmp = path + ".tmp"
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "best": best}, tmp)
+    os.replace(tmp, path)
+
+
+def config_with(cfg: TrainKeypointsConfig, **changes) -> TrainKeypointsConfig:
+    return dataclasses.replace(cfg, **{k: v for k, v in changes.items() if v is not None})
