@@ -6,6 +6,7 @@ Errors in the user's input (`InputError`) print one line and exit with code 2.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -73,6 +74,61 @@ def synth(
     typer.echo(f"dataset ready: {out}")
     if preview:
         typer.echo(f"preview: {write_preview(str(out), str(out / 'preview.png'))}")
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    episode: Path = typer.Argument(..., help="Episode folder (camera.json, joints.csv, images/)."),
+    out: Path = typer.Option(..., help="Output folder for calibration.json and overlays."),
+    mode: str = typer.Option("batch", help="batch (pool all frames, the paper's) or single (per frame, combined)."),
+    model: Optional[Path] = typer.Option(None, help="Keypoint model .safetensors (default: the built-in one)."),
+    visibility: str = typer.Option("builtin", help="builtin | none"),
+    confidence: float = typer.Option(0.3, help="Minimum heatmap peak for a keypoint to be used."),
+    overlays: int = typer.Option(12, help="Overlay PNGs to write (evenly spaced frames)."),
+    video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
+) -> None:
+    """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
+    from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
+
+    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence)
+    res = calibrate_episode(str(episode), str(out), str(model) if model else None, cfg, overlays=overlays, video=video)
+    _print_calibration(res)
+    typer.echo(f"wrote {out / 'calibration.json'}")
+
+
+def _print_calibration(res: dict) -> None:
+    T = res["T_cam_base"]
+    typer.echo("T_cam_base =")
+    for row in T:
+        typer.echo("  [" + ", ".join(f"{v:+.5f}" for v in row) + "]")
+    rep = res.get("reprojection_error_px", {})
+    unc = res.get("uncertainty", {})
+    typer.echo(
+        f"frames used {res['frames_used']}/{res['frames_total']}, keypoints used {res['keypoints_used']}, "
+        f"reprojection error {rep.get('mean', float('nan')):.2f} px (mean)"
+    )
+    if "std_translation_m" in unc:
+        typer.echo(f"uncertainty (1 sigma): translation {unc['std_translation_m'] * 1000:.1f} mm, rotation {unc['std_rotation_deg']:.2f} deg (Jacobian)"
+                   + (f"; bootstrap {unc['bootstrap_std_translation_m'] * 1000:.1f} mm, {unc['bootstrap_std_rotation_deg']:.2f} deg" if "bootstrap_std_translation_m" in unc else ""))
+
+
+@app.command("demo")
+def demo_cmd(
+    out: Path = typer.Option(Path("demo_out"), help="Output folder."),
+    frames: int = typer.Option(40, help="Frames in the generated episode."),
+    seed: int = typer.Option(7, help="Seed of the generated episode."),
+    model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
+) -> None:
+    """Generate a partial-view episode, calibrate it with the built-in model, report the error."""
+    from ctrnetx.pipeline.demo import run_demo
+
+    r = run_demo(str(out), frames, seed, str(model) if model else None)
+    _print_calibration(r["result"])
+    e = r["errors"]
+    typer.echo(f"episode: {r['episode']} ({r['frames']} frames, robot parts visible in {r['frames_with_robot']})")
+    typer.echo(f"error against ground truth: ADD {e['add_m'] * 1000:.1f} mm, rotation {e['rotation_deg']:.2f} deg, translation {e['translation_m'] * 1000:.1f} mm")
+    ov = r["result"].get("overlays", {})
+    typer.echo(f"overlays: {os.path.join(str(out), 'calibration', 'overlays')}" + (f", video: {ov['video']}" if ov.get("video") else ""))
 
 
 train_app = typer.Typer(no_args_is_help=True, help="Train models: keypoints (synthetic pre-training), visibility (few-shot).")

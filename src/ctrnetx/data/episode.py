@@ -45,7 +45,8 @@ class Episode:
         return len(self.image_names)
 
 
-def _robot_ref(root: str) -> str:
+def robot_ref_of(root: str) -> str:
+    """The robot an episode names in robot.json (default: panda)."""
     path = os.path.join(root, "robot.json")
     if not os.path.exists(path):
         return "panda"
@@ -118,7 +119,7 @@ def load_episode(root: str, expected_joint_names: list[str] | tuple[str, ...] | 
     missing = [n for n in names if not os.path.exists(os.path.join(root, "images", n))]
     if missing:
         raise InputError(f"{len(missing)} image(s) listed in joints.csv are missing from {os.path.join(root, 'images')}, e.g. {missing[0]}")
-    return Episode(root, intr, names, joints, header, _robot_ref(root), distortion)
+    return Episode(root, intr, names, joints, header, robot_ref_of(root), distortion)
 
 
 def write_episode_files(root: str, intr: Intrinsics, image_names: list[str], joints: np.ndarray, joint_names, robot_ref: str) -> None:

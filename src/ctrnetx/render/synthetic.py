@@ -12,7 +12,7 @@ import os
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet as pb
+from ctrnetx.render.pybullet_quiet import pb
 
 from ctrnetx.geometry.intrinsics import Intrinsics
 from ctrnetx.render.gl_camera import TINY_RENDERER_OFFSET_PX, depth_from_buffer, gl_projection, gl_view, to_pybullet
@@ -96,6 +96,11 @@ class SyntheticRenderer:
             self._joint_index[info[1].decode()] = i
             self._pb_link_to_ours[i] = robot.link_index(info[12].decode())
         self._ours_to_pb = {v: k for k, v in self._pb_link_to_ours.items()}
+        # the meshes' own textures, restored by reset_appearance (-1 would not undo an override)
+        shapes = pb.getVisualShapeData(self.body, flags=pb.VISUAL_SHAPE_DATA_TEXTURE_UNIQUE_IDS, physicsClientId=c)
+        self._textures: dict[str, int] = {}
+        self._white = self._white_texture()
+        self._original_texture = {s[1]: (s[-1] if s[-1] >= 0 else self._white) for s in shapes}
         self._seg_lut = np.full(len(self._pb_link_to_ours) + 1, BACKGROUND, dtype=np.int16)
         for pb_link, ours in self._pb_link_to_ours.items():
             self._seg_lut[pb_link + 1] = ours
@@ -106,7 +111,6 @@ class SyntheticRenderer:
             self.props.append(self._make_prop(shapes[k % 3], (0.05, 0.05, 0.05)))
         self.tool_parts: list[_Prop] = [self._make_prop(shapes[k % 2 * 2], (0.03, 0.03, 0.03)) for k in range(3)]
         self._tool_seg: dict[int, int] = {}  # prop body -> robot link index it is rendered as
-        self._textures: dict[str, int] = {}
         self.hide_all_props()
 
     # ------------------------------------------------------------------ props
@@ -154,10 +158,18 @@ class SyntheticRenderer:
 
         quat = Rotation.from_matrix(T_world_prop[:3, :3]).as_quat()
         pb.resetBasePositionAndOrientation(prop.body, T_world_prop[:3, 3].tolist(), quat.tolist(), physicsClientId=c)
-        kwargs = {"rgbaColor": list(rgba)}
-        if texture is not None:
-            kwargs["textureUniqueId"] = self._texture(texture)
-        pb.changeVisualShape(prop.body, -1, physicsClientId=c, **kwargs)
+        tex = self._texture(texture) if texture is not None else self._white
+        pb.changeVisualShape(prop.body, -1, rgbaColor=list(rgba), textureUniqueId=tex, physicsClientId=c)
+
+    def _white_texture(self) -> int:
+        """A plain white texture: "no texture" that also undoes an earlier texture override."""
+        import tempfile
+
+        import cv2
+
+        path = os.path.join(tempfile.mkdtemp(prefix="ctrnetx-white-"), "white.png")
+        cv2.imwrite(path, np.full((4, 4, 3), 255, np.uint8))
+        return self._texture(path)
 
     def _texture(self, path: str) -> int:
         if path not in self._textures:
@@ -182,13 +194,16 @@ class SyntheticRenderer:
             kwargs["rgbaColor"] = list(rgba)
         if texture is not None and not hidden:
             kwargs["textureUniqueId"] = self._texture(texture)
+        elif not hidden:
+            kwargs["textureUniqueId"] = self._original_texture.get(pb_link, self._white)
         if kwargs:
             pb.changeVisualShape(self.body, pb_link, physicsClientId=self.client, **kwargs)
 
     def reset_appearance(self) -> None:
-        """Restore white modulation (mesh materials) and no texture override on every link."""
+        """Restore white modulation and each link's own texture."""
         for pb_link in self._pb_link_to_ours:
-            pb.changeVisualShape(self.body, pb_link, rgbaColor=[1, 1, 1, 1], textureUniqueId=-1, physicsClientId=self.client)
+            tex = self._original_texture.get(pb_link, -1)
+            pb.changeVisualShape(self.body, pb_link, rgbaColor=[1, 1, 1, 1], textureUniqueId=tex, physicsClientId=self.client)
 
     # ------------------------------------------------------------------ render
     def set_joints(self, q: np.ndarray, extra_joints: dict[str, float] | None = None) -> None:

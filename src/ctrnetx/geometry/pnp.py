@@ -1,0 +1,165 @@
+"""Perspective-n-Point: OpenCV SQPnP inside RANSAC, then confidence-weighted Levenberg-Marquardt,
+with degeneracy checks and a pose covariance from the final Jacobian.
+
+Points: `object_points (N, 3)` in the object (robot base) frame, m; `image_points (N, 2)` px.
+The result is `T_cam_obj` (4x4) or `None` with a `reason`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+MIN_POINTS = 4
+
+
+@dataclass
+class PnPResult:
+    """`T_cam_obj (4, 4)` or None; `inliers (N,)` bool; `rmse_px` of weighted inliers;
+    `cov (6, 6)` of (rotation vector rad, translation m) when estimable; `reason` when it failed."""
+
+    T_cam_obj: np.ndarray | None
+    inliers: np.ndarray
+    rmse_px: float = float("nan")
+    cov: np.ndarray | None = None
+    reason: str | None = None
+    num_points: int = 0
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.T_cam_obj is not None
+
+    def std_translation_m(self) -> float:
+        return float(np.sqrt(np.trace(self.cov[3:, 3:]))) if self.cov is not None else float("nan")
+
+    def std_rotation_deg(self) -> float:
+        return float(np.degrees(np.sqrt(np.trace(self.cov[:3, :3])))) if self.cov is not None else float("nan")
+
+
+def _to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
+    T[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
+    return T
+
+
+def degeneracy(object_points: np.ndarray) -> str | None:
+    """Why these 3D points cannot fix a pose (fewer than 4, or nearly collinear), else None."""
+    if len(object_points) < MIN_POINTS:
+        return f"only {len(object_points)} usable keypoint(s); PnP needs at least {MIN_POINTS}"
+    centred = object_points - object_points.mean(0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    if s[0] < 1e-6 or s[1] / s[0] < 1e-3:
+        return "the usable keypoints are (nearly) collinear, so the pose is not determined"
+    return None
+
+
+def refine_weighted(object_points, image_points, K, rvec, tvec, weights=None, dist=None, iterations: int = 20):
+    """Weighted Levenberg-Marquardt on the reprojection error. Returns (rvec, tvec, J, r) at the optimum,
+    where J `(2N, 6)` and r `(2N,)` are the weighted Jacobian and residuals."""
+    obj = np.ascontiguousarray(object_points, dtype=np.float64).reshape(-1, 1, 3)
+    img = np.asarray(image_points, dtype=np.float64).reshape(-1, 2)
+    w = np.ones(len(img)) if weights is None else np.asarray(weights, dtype=np.float64)
+    sw = np.repeat(np.sqrt(w), 2)
+    dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
+    rvec, tvec = np.asarray(rvec, dtype=np.float64).reshape(3), np.asarray(tvec, dtype=np.float64).reshape(3)
+    lam = 1e-3
+
+    def residual(rv, tv):
+        proj, jac = cv2.projectPoints(obj, rv, tv, K, dist)
+        r = (proj.reshape(-1, 2) - img).reshape(-1) * sw
+        return r, jac[:, :6] * sw[:, None]
+
+    r, J = residual(rvec, tvec)
+    cost = r @ r
+    for _ in range(iterations):
+        H = J.T @ J
+        g = J.T @ r
+        try:
+            delta = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
+        except np.linalg.LinAlgError:
+            break
+        rv2, tv2 = rvec + delta[:3], tvec + delta[3:]
+        r2, J2 = residual(rv2, tv2)
+        c2 = r2 @ r2
+        if c2 < cost:
+            rvec, tvec, r, J, cost = rv2, tv2, r2, J2, c2
+            lam = max(lam / 10, 1e-9)
+            if np.abs(delta).max() < 1e-10:
+                break
+        else:
+            lam *= 10
+            if lam > 1e8:
+                break
+    return rvec, tvec, J, r
+
+
+def solve_pnp(
+    object_points: np.ndarray,
+    image_points: np.ndarray,
+    K: np.ndarray,
+    weights: np.ndarray | None = None,
+    dist: np.ndarray | None = None,
+    ransac: bool = True,
+    reprojection_threshold_px: float = 8.0,
+    ransac_iterations: int = 300,
+    seed: int = 0,
+) -> PnPResult:
+    """Robust PnP. See the module docstring for conventions."""
+    obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
+    img = np.asarray(image_points, dtype=np.float64).reshape(-1, 2)
+    n = len(obj)
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    finite = np.isfinite(obj).all(1) & np.isfinite(img).all(1) & np.isfinite(w) & (w > 0)
+    inliers = np.zeros(n, dtype=bool)
+    reason = degeneracy(obj[finite])
+    if reason:
+        return PnPResult(None, inliers, reason=reason, num_points=int(finite.sum()))
+    K = np.asarray(K, dtype=np.float64)
+    dist_cv = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
+    idx = np.nonzero(finite)[0]
+    o, i2 = np.ascontiguousarray(obj[idx]), np.ascontiguousarray(img[idx])
+    ok = False
+    if ransac and len(idx) > MIN_POINTS + 1:
+        cv2.setRNGSeed(seed)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            o, i2, K, dist_cv, iterationsCount=ransac_iterations, reprojectionError=reprojection_threshold_px,
+            confidence=0.999, flags=cv2.SOLVEPNP_SQPNP,
+        )
+        sel = np.zeros(len(idx), dtype=bool)
+        if ok and inl is not None and len(inl) >= MIN_POINTS:
+            sel[inl.reshape(-1)] = True
+        else:
+            ok = False
+    if not ok:
+        ok, rvec, tvec = cv2.solvePnP(o, i2, K, dist_cv, flags=cv2.SOLVEPNP_SQPNP)
+        sel = np.ones(len(idx), dtype=bool)
+        if not ok:
+            return PnPResult(None, inliers, reason="PnP solver found no pose", num_points=len(idx))
+    if degeneracy(o[sel]):
+        return PnPResult(None, inliers, reason="the RANSAC inliers are degenerate: " + degeneracy(o[sel]), num_points=len(idx))
+    rvec, tvec, J, r = refine_weighted(o[sel], i2[sel], K, rvec, tvec, w[idx][sel], dist_cv)
+    # re-select inliers with the refined pose, then refine once more
+    proj = cv2.projectPoints(o.reshape(-1, 1, 3), rvec, tvec, K, dist_cv)[0].reshape(-1, 2)
+    err = np.linalg.norm(proj - i2, axis=1)
+    sel2 = err < reprojection_threshold_px
+    if sel2.sum() >= MIN_POINTS and not degeneracy(o[sel2]) and not np.array_equal(sel2, sel):
+        sel = sel2
+        rvec, tvec, J, r = refine_weighted(o[sel], i2[sel], K, rvec, tvec, w[idx][sel], dist_cv)
+    T = _to_T(rvec, tvec)
+    z = (o[sel] @ T[:3, :3].T + T[:3, 3])[:, 2]
+    if not np.all(np.isfinite(T)) or np.any(z <= 0):
+        return PnPResult(None, inliers, reason="the pose puts keypoints behind the camera", num_points=len(idx))
+    inliers[idx[sel]] = True
+    wsel = w[idx][sel]
+    dof = max(1, 2 * int(sel.sum()) - 6)
+    sigma2 = float(r @ r) / dof
+    try:
+        cov = sigma2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = None
+    rmse = float(np.sqrt(float(r @ r) / max(wsel.sum(), 1e-9)))
+    return PnPResult(T, inliers, rmse, cov, None, len(idx))

@@ -1,0 +1,290 @@
+"""Calibrate one episode: detect keypoints, decide visibility, solve PnP (batch or per frame).
+
+Batch mode (the paper's): pool the selected keypoints of all frames into one robust PnP, since
+`T_cam_base` is fixed. Single mode: one PnP per frame, combined robustly. Beyond the paper, the
+first estimate re-selects keypoints: every keypoint whose projection falls in the frame and whose
+detection agrees with it is used in a second solve. The uncertainty comes from the PnP Jacobian
+and from a bootstrap over frames.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
+from ctrnetx.data.io import read_image, write_json
+from ctrnetx.errors import InputError
+from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
+from ctrnetx.models.keypoint_net import KeypointNet
+from ctrnetx.models.store import load_model
+from ctrnetx.pipeline.detect import Detections, detect
+from ctrnetx.pipeline.visibility import decide, parse_source
+from ctrnetx.robot.model import Robot
+from ctrnetx.robot.spec import load_robot
+
+MODES = ("batch", "single")
+
+
+@dataclass
+class CalibrationConfig:
+    mode: str = "batch"
+    visibility: str = "builtin"
+    decoder: str = "dark"
+    part_threshold: float = 0.5
+    confidence_threshold: float = 0.3
+    reprojection_threshold: float = 0.02  # RANSAC / re-selection radius, fraction of the image diagonal
+    reselect: bool = True
+    reselect_min_confidence: float = 0.1
+    bootstrap: int = 30
+    batch_size: int = 8
+
+
+@dataclass
+class Calibration:
+    """The result: `T_cam_base` or None, the per-frame record and the summary written to JSON."""
+
+    T_cam_base: np.ndarray | None
+    summary: dict
+    frames: list[dict]
+
+
+def _project(T: np.ndarray, K: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = p @ T[:3, :3].T + T[:3, 3]
+    z = c[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K[0, 0] * c[..., 0] / z + K[0, 2], K[1, 1] * c[..., 1] / z + K[1, 2]], -1)
+    return uv, z
+
+
+def _in_frame(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray:
+    return (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < h - 0.5)
+
+
+def run_detection(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, progress: bool = True) -> Detections:
+    """Detect keypoints on every frame, checking each image against the intrinsics."""
+    n = len(episode)
+    bar = tqdm(total=n, desc="detect", unit="frame", disable=None if progress else True)
+    try:
+        return _detect_all(model, episode, cfg, bar)
+    except InputError:
+        bar.leave = False  # erase the bar so the error stays one line
+        raise
+    finally:
+        bar.close()
+
+
+def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, bar) -> Detections:
+    intr = episode.intrinsics
+    parts = []
+    n = len(episode)
+    for start in range(0, n, cfg.batch_size):
+        imgs = []
+        for i in range(start, min(n, start + cfg.batch_size)):
+            img = read_image(episode.image_path(i))
+            if img.shape[1] != intr.width or img.shape[0] != intr.height:
+                raise InputError(
+                    f"image {episode.image_names[i]} is {img.shape[1]}x{img.shape[0]} but camera.json says "
+                    f"{intr.width}x{intr.height}; fix camera.json or the images"
+                )
+            imgs.append(img)
+        parts.append(detect(model, imgs, cfg.decoder))
+        bar.update(len(imgs))
+    return Detections(*(np.concatenate([getattr(d, f) for d in parts]) for f in ("uv", "confidence", "part_prob", "mask_prob")))
+
+
+def _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px) -> PnPResult:
+    return solve_pnp(kp3d[use], uv[use], K, conf[use], dist, reprojection_threshold_px=thr_px)
+
+
+def _reselect(T, kp3d, uv, conf, K, w, h, radius_px, min_conf) -> np.ndarray:
+    proj, z = _project(T, K, kp3d)
+    close = np.linalg.norm(proj - uv, axis=-1) < radius_px
+    return _in_frame(proj, z, w, h) & close & (conf >= min_conf)
+
+
+def _rotation_mean(Rs: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(Rs.sum(0))
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    return R
+
+
+def combine_poses(Ts: list[np.ndarray]) -> np.ndarray:
+    """Robust combination of per-frame `T_cam_base`: frames whose translation lies within 3 MADs
+    (at least 1 cm) of the median, then the mean translation and chordal mean rotation."""
+    t = np.stack([T[:3, 3] for T in Ts])
+    med = np.median(t, 0)
+    d = np.linalg.norm(t - med, axis=1)
+    mad = max(np.median(d), 0.01 / 3)
+    keep = d <= 3 * mad
+    R = _rotation_mean(np.stack([T[:3, :3] for T, k in zip(Ts, keep) if k]))
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t[keep].mean(0)
+    return T
+
+
+def _bootstrap(T, kp3d, uv, conf, used, K, dist, n, seed=0) -> dict:
+    """Spread of the batch estimate when frames are resampled with replacement."""
+    frames = np.nonzero(used.any(1))[0]
+    if n <= 0 or len(frames) < 2:
+        return {}
+    rng = np.random.default_rng(seed)
+    rvec0 = cv2.Rodrigues(T[:3, :3])[0].reshape(3)
+    ts, rs = [], []
+    for _ in range(n):
+        pick = rng.choice(frames, size=len(frames), replace=True)
+        sel_o = np.concatenate([kp3d[f][used[f]] for f in pick])
+        sel_i = np.concatenate([uv[f][used[f]] for f in pick])
+        sel_w = np.concatenate([conf[f][used[f]] for f in pick])
+        rv, tv, _, _ = refine_weighted(sel_o, sel_i, K, rvec0, T[:3, 3], sel_w, dist, iterations=10)
+        ts.append(tv)
+        rs.append(rv)
+    ts, rs = np.array(ts), np.array(rs)
+    return {
+        "bootstrap_std_translation_m": float(np.sqrt(np.trace(np.cov(ts.T)))),
+        "bootstrap_std_rotation_deg": float(np.degrees(np.sqrt(np.trace(np.cov(rs.T))))),
+        "bootstrap_samples": int(n),
+    }
+
+
+def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: CalibrationConfig, progress: bool = True) -> Calibration:
+    """Estimate `T_cam_base` for an episode (see the module docstring)."""
+    if cfg.mode not in MODES:
+        raise InputError(f"unknown mode '{cfg.mode}': use batch or single")
+    parse_source(cfg.visibility)
+    if model.cfg.keypoint_set not in robot.keypoint_set_names:
+        raise InputError(f"the model predicts keypoint set '{model.cfg.keypoint_set}', which robot '{robot.name}' does not define")
+    kps = robot.keypoint_set(model.cfg.keypoint_set)
+    if list(kps.names) != list(model.cfg.keypoint_names):
+        raise InputError(f"the model was trained for other keypoints than robot '{robot.name}' defines in set '{kps.name}'; use a model trained for this robot")
+    det = run_detection(model, episode, cfg, progress)
+    return calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg)
+
+
+def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: CalibrationConfig) -> Calibration:
+    """The geometric half of `calibrate`: visibility decisions, PnP, re-selection, uncertainty."""
+    source = parse_source(cfg.visibility)
+    kps = robot.keypoint_set(keypoint_set)
+    intr = episode.intrinsics
+    K = intr.K
+    dist = episode.distortion
+    w, h = intr.width, intr.height
+    thr = cfg.reprojection_threshold * float(np.hypot(w, h))
+    kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name).numpy()
+    vis = decide(source, part_names, det.part_prob, list(kps.parts), det.confidence, cfg.part_threshold, cfg.confidence_threshold)
+    T_frames: list[np.ndarray | None] = [None] * len(episode)
+    reasons: list[str | None] = [None] * len(episode)
+    used = np.zeros_like(vis.keypoint_ok)
+    summary: dict = {"mode": cfg.mode, "visibility": cfg.visibility, "decoder": cfg.decoder}
+    T_final: np.ndarray | None = None
+    result: PnPResult | None = None
+    if cfg.mode == "batch":
+        use = vis.keypoint_ok
+        result = _solve_pooled(kp3d, det.uv, det.confidence, use, K, dist, thr)
+        if result.ok and cfg.reselect:
+            use2 = _reselect(result.T_cam_obj, kp3d, det.uv, det.confidence, K, w, h, thr, cfg.reselect_min_confidence)
+            r2 = _solve_pooled(kp3d, det.uv, det.confidence, use2, K, dist, thr)
+            if r2.ok:
+                result, use = r2, use2
+        if result.ok:
+            T_final = result.T_cam_obj
+            used = np.zeros_like(use)
+            used[use] = result.inliers
+            summary["uncertainty"] = {
+                "std_translation_m": result.std_translation_m(),
+                "std_rotation_deg": result.std_rotation_deg(),
+                **_bootstrap(T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap),
+            }
+        else:
+            summary["reason"] = result.reason
+    else:
+        for i in range(len(episode)):
+            use = vis.keypoint_ok[i]
+            r = solve_pnp(kp3d[i][use], det.uv[i][use], K, det.confidence[i][use], dist, reprojection_threshold_px=thr)
+            if r.ok and cfg.reselect:
+                use2 = _reselect(r.T_cam_obj, kp3d[i], det.uv[i], det.confidence[i], K, w, h, thr, cfg.reselect_min_confidence)
+                r2 = solve_pnp(kp3d[i][use2], det.uv[i][use2], K, det.confidence[i][use2], dist, reprojection_threshold_px=thr)
+                if r2.ok:
+                    r, use = r2, use2
+            if r.ok:
+                T_frames[i] = r.T_cam_obj
+                used[i][use] = r.inliers
+            else:
+                reasons[i] = r.reason
+        good = [T for T in T_frames if T is not None]
+        if good:
+            T_final = combine_poses(good)
+            t = np.stack([T[:3, 3] for T in good])
+            summary["uncertainty"] = {"spread_translation_m": float(np.sqrt(np.trace(np.cov(t.T)))) if len(good) > 1 else float("nan")}
+        else:
+            summary["reason"] = "no frame had enough usable keypoints for PnP"
+    # reprojection error of the used keypoints under the final estimate
+    if T_final is not None and used.any():
+        proj, _ = _project(T_final, K, kp3d)
+        err = np.linalg.norm(proj - det.uv, axis=-1)[used]
+        summary["reprojection_error_px"] = {"mean": float(err.mean()), "median": float(np.median(err))}
+    summary["frames_total"] = len(episode)
+    summary["frames_used"] = int(used.any(1).sum())
+    summary["keypoints_used"] = int(used.sum())
+    frames = []
+    for i in range(len(episode)):
+        rec = {
+            "image": episode.image_names[i],
+            "keypoints": np.round(det.uv[i], 3).tolist(),
+            "confidence": np.round(det.confidence[i], 4).tolist(),
+            "visibility": {p: {"probability": round(float(vis.part_prob[i, j]), 4), "visible": bool(vis.part_visible[i, j])} for j, p in enumerate(vis.part_names)},
+            "selected": vis.keypoint_ok[i].tolist(),
+            "used": used[i].tolist(),
+        }
+        if cfg.mode == "single":
+            rec["T_cam_base"] = T_frames[i].tolist() if T_frames[i] is not None else None
+            if T_frames[i] is None:
+                rec["reason"] = reasons[i]
+        frames.append(rec)
+    summary["settings"] = asdict(cfg)
+    summary["keypoint_set"] = kps.name
+    summary["keypoint_names"] = list(kps.names)
+    return Calibration(T_final, summary, frames)
+
+
+def calibration_json(cal: Calibration, robot: Robot, model_path: str | None) -> dict:
+    return {
+        "T_cam_base": cal.T_cam_base.tolist() if cal.T_cam_base is not None else None,
+        "robot": robot.name,
+        "model": model_path or "built-in",
+        **cal.summary,
+        "frames": cal.frames,
+    }
+
+
+def calibrate_episode(episode_dir: str, out_dir: str, model_path: str | None = None, cfg: CalibrationConfig | None = None, overlays: int = 12, video: bool = True, progress: bool = True) -> dict:
+    """Calibrate the episode in `episode_dir`; write `out_dir/calibration.json` and overlays.
+
+    Raises `InputError` (after writing calibration.json with the reason) when no pose is found.
+    """
+    cfg = cfg or CalibrationConfig()
+    if not os.path.isdir(episode_dir):
+        raise InputError(f"episode folder not found: {episode_dir}")
+    robot = load_robot(robot_ref_of(episode_dir))
+    episode = load_episode(episode_dir, robot.joint_names)
+    model = load_model(model_path, robot.name)
+    cal = calibrate(episode, robot, model, cfg, progress)
+    os.makedirs(out_dir, exist_ok=True)
+    result = calibration_json(cal, robot, model_path)
+    write_json(os.path.join(out_dir, "calibration.json"), result)
+    if cal.T_cam_base is None:
+        raise InputError(f"no camera pose found: {cal.summary.get('reason')}; check that the robot is in view (wrote {os.path.join(out_dir, 'calibration.json')})")
+    if overlays > 0 or video:
+        from ctrnetx.pipeline.overlay import write_overlays
+
+        result["overlays"] = write_overlays(episode, robot, cal, out_dir, count=overlays, video=video, progress=progress)
+    return result

@@ -1,0 +1,77 @@
+"""Overlays to judge a calibration by eye: the robot silhouette rendered at the estimated
+`T_cam_base` outlined over each frame, detected keypoints (filled = used, hollow = not used)
+and their projections under the estimate (small crosses). PNGs for a few frames, an MP4 for all."""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ctrnetx.data.episode import Episode
+from ctrnetx.data.io import read_image, write_image
+from ctrnetx.render.draw import draw_keypoints, draw_mask_outline, part_color, put_label
+from ctrnetx.render.synthetic import SyntheticRenderer
+from ctrnetx.robot.model import Robot
+
+
+def render_robot_mask(renderer: SyntheticRenderer, robot: Robot, q: np.ndarray, intr, T_cam_base: np.ndarray) -> np.ndarray:
+    """Boolean robot mask `(H, W)` rendered at joints `q (J,)` from `T_cam_base`."""
+    renderer.set_joints(q)
+    return renderer.render(intr, T_cam_base, rgb=False).seg >= 0
+
+
+def overlay_frame(img: np.ndarray, mask: np.ndarray, uv: np.ndarray, used: np.ndarray, proj: np.ndarray, colors, label: str) -> np.ndarray:
+    out = draw_mask_outline(img, mask, (0, 255, 0), 2, fill_alpha=0.25)
+    out = draw_keypoints(out, uv, colors, hollow=~used, radius=3)
+    for u, v in proj:
+        if np.isfinite(u) and np.isfinite(v):
+            cv2.drawMarker(out, (int(round(u)), int(round(v))), (255, 255, 255), cv2.MARKER_CROSS, 6, 1)
+    return put_label(out, label)
+
+
+def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int = 12, video: bool = True, progress: bool = True) -> dict:
+    """Write `overlays/NNNNN.png` for `count` evenly spaced frames and `overlay.mp4` for all frames."""
+    if robot.urdf.source_path is None:
+        return {}
+    T = cal.T_cam_base
+    intr = episode.intrinsics
+    renderer = SyntheticRenderer(robot, robot.urdf.source_path)
+    kps = robot.keypoint_set(cal.summary["keypoint_set"])
+    part_names = list(robot.part_names)
+    colors = [part_color(part_names.index(p)) if p in part_names else (255, 255, 255) for p in kps.parts]
+    kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name).numpy()
+    n = len(episode)
+    pick = set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()) if count > 0 else set()
+    frames = range(n) if video else sorted(pick)
+    os.makedirs(os.path.join(out_dir, "overlays"), exist_ok=True)
+    writer, tmp_video, pngs = None, os.path.join(out_dir, "overlay.tmp.mp4"), []
+    for i in tqdm(frames, desc="overlays", unit="frame", disable=None if progress else True):
+        img = read_image(episode.image_path(i))
+        mask = render_robot_mask(renderer, robot, episode.joints[i], intr, T)
+        c = kp3d[i] @ T[:3, :3].T + T[:3, 3]
+        proj = np.stack([intr.fx * c[:, 0] / c[:, 2] + intr.cx, intr.fy * c[:, 1] / c[:, 2] + intr.cy], -1)
+        fr = cal.frames[i]
+        used = np.asarray(fr["used"], dtype=bool)
+        vis = [p for p, d in fr["visibility"].items() if d["visible"]]
+        label = f"{fr['image']}  used {used.sum()}/{len(used)}  visible: {', '.join(vis) if vis else 'none'}"
+        out = overlay_frame(img, mask, np.asarray(fr["keypoints"]), used, proj, colors, label)
+        if i in pick:
+            path = os.path.join(out_dir, "overlays", f"{i:05d}.png")
+            write_image(path, out)
+            pngs.append(path)
+        if video and n > 1:
+            if writer is None:
+                writer = cv2.VideoWriter(tmp_video, cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (out.shape[1], out.shape[0]))
+            writer.write(out[..., ::-1])
+    renderer.close()
+    result = {"pngs": pngs}
+    if writer is not None:
+        writer.release()
+        final = os.path.join(out_dir, "overlay.mp4")
+        os.replace(tmp_video, final)
+        result["video"] = final
+    return result

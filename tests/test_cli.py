@@ -1,0 +1,128 @@
+"""The command line: help, version, and one-line errors with exit code 2 for bad input."""
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "ctrnetx.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_help_lists_every_command():
+    r = run_cli("--help")
+    assert r.returncode == 0
+    for cmd in ("synth", "train", "calibrate", "demo", "robot"):
+        assert cmd in r.stdout
+    v = run_cli("--version")
+    assert v.returncode == 0 and v.stdout.startswith("ctrnetx ")
+
+
+@pytest.fixture(scope="module")
+def good_episode(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("cli"))
+    generate(SynthJob(out, 1, seed=2, workers=1), config_from_options("episode", 160, 120, 3), progress=False)
+    return os.path.join(out, "episodes", "episode_00000")
+
+
+@pytest.fixture(scope="module")
+def random_model(tmp_path_factory, panda):
+    from ctrnetx.models.keypoint_net import KeypointNet, KeypointNetConfig
+    from ctrnetx.models.store import save_model
+
+    kp = panda.keypoint_set("ctrnetx")
+    net = KeypointNet(KeypointNetConfig(keypoint_names=list(kp.names), part_names=list(panda.part_names), input_width=160, input_height=128), pretrained=False)
+    path = str(tmp_path_factory.mktemp("model") / "random.safetensors")
+    save_model(net, path)
+    return path
+
+
+def _copy(src, tmp_path):
+    dst = str(tmp_path / "ep")
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _rewrite_joints(ep, fn):
+    path = os.path.join(ep, "joints.csv")
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    rows = fn(rows)
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+def _assert_one_line_error(r, *words):
+    assert r.returncode == 2, r.stdout + r.stderr
+    # what a terminal shows: the text after the last carriage return of each line (progress bars erase themselves)
+    lines = [ln.split("\r")[-1] for ln in r.stderr.split("\n")]
+    lines = [ln for ln in lines if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    assert "Traceback" not in r.stderr
+    for w in words:
+        assert w in lines[0]
+
+
+def test_missing_episode(tmp_path, random_model):
+    _assert_one_line_error(run_cli("calibrate", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--model", random_model), "not found")
+
+
+def test_missing_camera(good_episode, tmp_path, random_model):
+    ep = _copy(good_episode, tmp_path)
+    os.remove(os.path.join(ep, "camera.json"))
+    _assert_one_line_error(run_cli("calibrate", ep, "--out", str(tmp_path / "o"), "--model", random_model), "camera")
+
+
+def test_wrong_joint_count(good_episode, tmp_path, random_model):
+    ep = _copy(good_episode, tmp_path)
+    _rewrite_joints(ep, lambda rows: [r[:-1] for r in rows])
+    _assert_one_line_error(run_cli("calibrate", ep, "--out", str(tmp_path / "o"), "--model", random_model), "joint columns")
+
+
+def test_nan_joint(good_episode, tmp_path, random_model):
+    ep = _copy(good_episode, tmp_path)
+    _rewrite_joints(ep, lambda rows: rows[:1] + [[rows[1][0], "nan", *rows[1][2:]]] + rows[2:])
+    _assert_one_line_error(run_cli("calibrate", ep, "--out", str(tmp_path / "o"), "--model", random_model), "NaN")
+
+
+def test_missing_and_unreadable_images(good_episode, tmp_path, random_model):
+    ep = _copy(good_episode, tmp_path)
+    first = sorted(os.listdir(os.path.join(ep, "images")))[0]
+    os.remove(os.path.join(ep, "images", first))
+    _assert_one_line_error(run_cli("calibrate", ep, "--out", str(tmp_path / "o"), "--model", random_model), "missing")
+    with open(os.path.join(ep, "images", first), "wb") as f:
+        f.write(b"not an image")
+    _assert_one_line_error(run_cli("calibrate", ep, "--out", str(tmp_path / "o"), "--model", random_model), "cannot read image")
+
+
+def test_intrinsics_size_mismatch(good_episode, tmp_path, random_model):
+    ep = _copy(good_episode, tmp_path)
+    path = os.path.join(ep, "camera.json")
+    with open(path) as f:
+        cam = json.load(f)
+    cam["width"] = 640
+    with open(path, "w") as f:
+        json.dump(cam, f)
+    _assert_one_line_error(run_cli("calibrate", ep, "--out", str(tmp_path / "o"), "--model", random_model), "camera.json says")
+
+
+def test_too_few_keypoints_keeps_a_record(good_episode, tmp_path, random_model):
+    out = tmp_path / "o"
+    r = run_cli("calibrate", good_episode, "--out", str(out), "--model", random_model, "--confidence", "0.99")
+    _assert_one_line_error(r, "no camera pose")
+    with open(out / "calibration.json") as f:
+        rec = json.load(f)
+    assert rec["T_cam_base"] is None and "at least 4" in rec["reason"] and len(rec["frames"]) == 3
+
+
+def test_bad_options(tmp_path):
+    _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--regime", "bogus", "--num", "1"), "unknown regime")
+    _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--size", "12by3"), "size")
+    _assert_one_line_error(run_cli("robot", "no_such_robot"), "unknown robot")

@@ -1,0 +1,59 @@
+import numpy as np
+import pytest
+import torch
+
+from ctrnetx.errors import InputError
+from ctrnetx.models.backbone import EfficientNetLite0, load_imagenet_weights
+from ctrnetx.models.keypoint_net import KeypointNet, KeypointNetConfig
+from ctrnetx.models.store import load_model, model_metadata, save_model
+
+
+def test_imagenet_weights_label_real_photos():
+    import cv2
+    import skimage.data
+
+    m = EfficientNetLite0()
+    load_imagenet_weights(m)
+    m.eval()
+    expected = {"chelsea": 285, "coffee": 967}  # Egyptian cat, espresso
+    for name, cls in expected.items():
+        img = cv2.resize(getattr(skimage.data, name)(), (224, 224), interpolation=cv2.INTER_AREA)
+        x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255.0
+        with torch.no_grad():
+            assert m(x).argmax().item() == cls
+
+
+def _tiny_cfg():
+    return KeypointNetConfig(keypoint_names=["a", "b", "c"], part_names=["base", "end_effector"], input_width=96, input_height=64)
+
+
+@pytest.mark.parametrize("size", [(64, 96), (72, 100), (128, 160)])
+def test_keypoint_net_any_size(size):
+    net = KeypointNet(_tiny_cfg(), pretrained=False).eval()
+    with torch.no_grad():
+        out = net(torch.rand(2, 3, *size))
+    h, w = size
+    assert out.heatmaps.shape == (2, 3, -(-h // 4), -(-w // 4))
+    assert out.mask_logits.shape == (2, 1, -(-h // 4), -(-w // 4))
+    assert out.part_logits.shape == (2, 2)
+
+
+def test_save_load_round_trip(tmp_path):
+    net = KeypointNet(_tiny_cfg(), pretrained=False).eval()
+    path = str(tmp_path / "m.safetensors")
+    save_model(net, path, {"step": 7})
+    back = load_model(path)
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        assert torch.allclose(net(x).heatmaps, back(x).heatmaps, atol=1e-6)
+    assert back.cfg.keypoint_names == ["a", "b", "c"]
+    assert model_metadata(path)["step"] == 7
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        load_model(str(tmp_path / "nope.safetensors"))
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(InputError, match="cannot read model"):
+        load_model(str(bad))

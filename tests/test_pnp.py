@@ -1,0 +1,59 @@
+import cv2
+import numpy as np
+import pytest
+
+from ctrnetx.geometry.pnp import solve_pnp
+
+K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+
+
+def _scene(n=30, seed=0):
+    rng = np.random.default_rng(seed)
+    obj = rng.uniform(-0.3, 0.3, (n, 3))
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]
+    T[:3, 3] = [0.1, -0.05, 1.5]
+    p = obj @ T[:3, :3].T + T[:3, 3]
+    uv = p[:, :2] / p[:, 2:] * 500 + [320, 240]
+    return obj, uv, T, rng
+
+
+def test_recovers_pose_noise_free():
+    obj, uv, T, _ = _scene()
+    r = solve_pnp(obj, uv, K)
+    assert r.ok and np.abs(r.T_cam_obj - T).max() < 1e-6
+    assert r.rmse_px < 1e-4 and r.inliers.all()
+
+
+def test_ransac_rejects_outliers():
+    obj, uv, T, rng = _scene(40)
+    noisy = uv + rng.normal(0, 0.3, uv.shape)
+    noisy[:8] += rng.choice([-1, 1], (8, 2)) * rng.uniform(40, 80, (8, 2))
+    r = solve_pnp(obj, noisy, K, reprojection_threshold_px=5.0)
+    assert r.ok
+    assert not r.inliers[:8].any() and r.inliers[8:].all()
+    assert np.linalg.norm(r.T_cam_obj[:3, 3] - T[:3, 3]) < 0.01
+    assert 0 < r.std_translation_m() < 0.02
+
+
+def test_weights_downweight_bad_points():
+    obj, uv, T, rng = _scene(12)
+    bad = uv.copy()
+    bad[0] += 4.0  # small error, within the RANSAC threshold
+    w = np.ones(12)
+    w[0] = 1e-4
+    r_w = solve_pnp(obj, bad, K, weights=w, ransac=False)
+    r_u = solve_pnp(obj, bad, K, ransac=False)
+    assert np.linalg.norm(r_w.T_cam_obj[:3, 3] - T[:3, 3]) < np.linalg.norm(r_u.T_cam_obj[:3, 3] - T[:3, 3])
+
+
+def test_too_few_and_degenerate_points():
+    obj, uv, _, _ = _scene()
+    r = solve_pnp(obj[:3], uv[:3], K)
+    assert not r.ok and "at least 4" in r.reason
+    line = np.stack([np.linspace(0, 1, 6), np.zeros(6), np.zeros(6)], 1)
+    r = solve_pnp(line, uv[:6], K)
+    assert not r.ok and "collinear" in r.reason
+    nan = uv.copy()
+    nan[:27] = np.nan
+    assert "only 3" in solve_pnp(obj, nan, K).reason

@@ -1,0 +1,115 @@
+"""Synthetic data engine, checked with independent code: stored labels against FK + projection."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from ctrnetx.data.io import read_mask
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, frame_paths, generate
+
+
+def _project(T, K, p):
+    c = p @ T[:3, :3].T + T[:3, 3]
+    return np.stack([K[0, 0] * c[:, 0] / c[:, 2] + K[0, 2], K[1, 1] * c[:, 1] / c[:, 2] + K[1, 2]], -1), c[:, 2]
+
+
+@pytest.fixture(scope="module")
+def partial_set(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("synth") / "partial")
+    cfg = config_from_options("partial", 160, 120, 5)
+    generate(SynthJob(out, 12, seed=3, workers=1), cfg, progress=False)
+    return out, cfg
+
+
+def test_keypoint_labels_match_fk_projection(partial_set, panda):
+    out, _ = partial_set
+    checked = 0
+    for i in range(12):
+        with open(frame_paths(out, i)[2]) as f:
+            meta = json.load(f)
+        K, T = np.array(meta["K"]), np.array(meta["T_cam_base"])
+        for set_name in ("ctrnetx", "dream"):
+            pts = panda.keypoints(torch.tensor([meta["joints"]], dtype=torch.float64), set_name)[0].numpy()
+            uv, z = _project(T, K, pts)
+            kp = meta["keypoints"][set_name]
+            in_frame = np.asarray(kp["in_frame"])
+            assert np.allclose(np.asarray(kp["uv"])[in_frame], uv[in_frame], atol=1e-3)
+            expect_in = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 159.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 119.5)
+            assert (in_frame == expect_in).all()
+            assert not np.asarray(kp["occluded"])[~in_frame].any()
+            checked += int(in_frame.sum())
+    assert checked > 0
+
+
+def test_visible_keypoints_lie_on_the_robot_mask(partial_set):
+    out, _ = partial_set
+    on, total = 0, 0
+    for i in range(12):
+        img_p, seg_p, meta_p = frame_paths(out, i)
+        with open(meta_p) as f:
+            meta = json.load(f)
+        seg = read_mask(seg_p)
+        kp = meta["keypoints"]["ctrnetx"]
+        for (u, v), inside, occ in zip(kp["uv"], kp["in_frame"], kp["occluded"]):
+            if inside and not occ:
+                total += 1
+                r, c = int(np.clip(round(v), 0, 119)), int(np.clip(round(u), 0, 159))
+                win = seg[max(0, r - 1) : r + 2, max(0, c - 1) : c + 2]
+                on += bool(((win > 0) & (win < 255)).any())
+    assert total > 0 and on / total > 0.9
+
+
+def test_part_labels_agree_with_segmentation(partial_set, panda):
+    out, cfg = partial_set
+    for i in range(12):
+        _, seg_p, meta_p = frame_paths(out, i)
+        with open(meta_p) as f:
+            meta = json.load(f)
+        seg = read_mask(seg_p).astype(int) - 1
+        for part, links in panda.parts.items():
+            px = int(np.isin(seg, [panda.link_index(ln) for ln in links]).sum())
+            lab = meta["parts"][part]
+            assert lab["visible_px"] == px
+            if lab["visible"]:
+                assert px > 0 and lab["fraction"] >= cfg.labels.part_min_fraction
+            assert 0.0 <= lab["fraction"] <= 1.0
+
+
+def test_resume_regenerates_identically(partial_set):
+    out, cfg = partial_set
+    img_p, seg_p, meta_p = frame_paths(out, 5)
+    with open(meta_p) as f:
+        before = f.read()
+    img_before = open(img_p, "rb").read()
+    os.remove(meta_p)
+    generate(SynthJob(out, 12, seed=3, workers=1), cfg, progress=False)
+    with open(meta_p) as f:
+        assert f.read() == before
+    assert open(img_p, "rb").read() == img_before
+
+
+def test_other_settings_in_same_folder_are_refused(partial_set):
+    from ctrnetx.errors import InputError
+
+    out, _ = partial_set
+    with pytest.raises(InputError, match="other settings"):
+        generate(SynthJob(out, 12, seed=4, workers=1), config_from_options("partial", 160, 120, 5), progress=False)
+
+
+def test_episode_is_a_canonical_episode(tmp_path, panda):
+    from ctrnetx.data.episode import load_episode
+
+    out = str(tmp_path / "ep")
+    generate(SynthJob(out, 1, seed=5, workers=1), config_from_options("episode", 160, 120, 6), progress=False)
+    ep_dir = os.path.join(out, "episodes", "episode_00000")
+    ep = load_episode(ep_dir, panda.joint_names)
+    assert len(ep) == 6 and ep.joints.shape == (6, 7)
+    lim = panda.joint_limits
+    assert (ep.joints >= lim[:, 0] - 1e-9).all() and (ep.joints <= lim[:, 1] + 1e-9).all()
+    with open(os.path.join(ep_dir, "ground_truth.json")) as f:
+        gt = json.load(f)
+    assert len(gt["frames"]) == 6 and np.asarray(gt["T_cam_base"]).shape == (4, 4)
+    assert not any(n.endswith(".tmp") for n in os.listdir(os.path.join(out, "episodes")))
