@@ -112,6 +112,44 @@ def _print_calibration(res: dict) -> None:
                    + (f"; bootstrap {unc['bootstrap_std_translation_m'] * 1000:.1f} mm, {unc['bootstrap_std_rotation_deg']:.2f} deg" if "bootstrap_std_translation_m" in unc else ""))
 
 
+@app.command("evaluate")
+def evaluate_cmd(
+    data: Path = typer.Argument(..., help="Episode folder, or a folder of episodes, with ground_truth.json."),
+    out: Path = typer.Option(..., help="Report folder."),
+    mode: list[str] = typer.Option(["batch", "single"], help="batch and/or single (repeat the option)."),
+    model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
+    keypoint_set: str = typer.Option("dream", help="Keypoints ADD is measured on."),
+    visibility: str = typer.Option("builtin", help="builtin | none"),
+) -> None:
+    """Calibrate episodes with ground truth and report ADD, AUC, pose errors, plots and a gallery."""
+    from ctrnetx.pipeline.evaluate import evaluate
+
+    m = evaluate(str(data), str(out), list(mode), str(model) if model else None, keypoint_set, visibility)
+    for name, s in m["modes"].items():
+        typer.echo(f"{name:6s}: AUC {s['auc_add'] * 100:.1f}, mean ADD {s['mean_add_m'] * 1000:.1f} mm, success {s['success_rate'] * 100:.0f}% over {s['frames']} frames")
+    typer.echo(f"report: {m['report']}")
+
+
+@app.command("convert")
+def convert_cmd(
+    src: Path = typer.Argument(..., help="Source folder."),
+    format: str = typer.Option(..., "--format", help="dream | droid | folder"),
+    out: Path = typer.Option(..., help="New episode folder."),
+    robot: str = typer.Option("panda", help="Robot name, spec .yaml or .urdf."),
+    intrinsics: Optional[Path] = typer.Option(None, help="droid: JSON with K, width, height of the camera."),
+    camera: Optional[str] = typer.Option(None, help="droid: camera serial (MP4 name prefix)."),
+    stride: int = typer.Option(1, help="droid: keep every N-th frame."),
+    K: Optional[Path] = typer.Option(None, "--K", help="folder: text file with the 3x3 camera matrix."),
+    units: str = typer.Option("auto", help="dream: keypoint location units (auto, m, cm)."),
+) -> None:
+    """Convert a DREAM directory, a raw DROID episode or a plain folder into an episode."""
+    from ctrnetx.data.loaders import convert
+    from ctrnetx.robot import load_robot
+
+    info = convert(str(src), format, str(out), load_robot(robot), intrinsics=str(intrinsics) if intrinsics else None, camera=camera, stride=stride, K=str(K) if K else None, units=units)
+    typer.echo(f"wrote episode {out} ({info['frames']} frames" + (", with ground truth" if info.get("ground_truth") else "") + ")")
+
+
 @app.command("demo")
 def demo_cmd(
     out: Path = typer.Option(Path("demo_out"), help="Output folder."),

@@ -41,13 +41,13 @@ class TrainKeypointsConfig:
     keypoint_set: str = "ctrnetx"
     input_width: int = 256
     input_height: int = 192
-    sigma_px: float = 3.0
+    sigma_px: float = 8.0  # 2 heatmap cells, as in DARK
     batch_size: int = 8
     steps: int = 4000
     lr: float = 1.5e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 150
-    heatmap_weight: float = 200.0
+    heatmap_weight: float = 100.0
     mask_weight: float = 0.5
     part_weight: float = 0.2
     occluded_weight: float = 0.3

@@ -1,0 +1,84 @@
+"""Loaders: a DREAM-style (NDDS) directory and a plain folder made from a synthetic episode,
+converted back and compared with the episode they came from."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from ctrnetx.data.episode import load_episode
+from ctrnetx.data.loaders import convert, kabsch
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+from ctrnetx.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def synthetic_episode(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("src"))
+    generate(SynthJob(out, 1, seed=21, workers=1), config_from_options("episode", 160, 120, 4), progress=False)
+    return os.path.join(out, "episodes", "episode_00000")
+
+
+def test_kabsch_recovers_transform():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(7, 3))
+    import cv2
+
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.4, -0.3, 1.0]))[0]
+    T[:3, 3] = [0.2, -0.1, 1.3]
+    assert np.allclose(kabsch(p, p @ T[:3, :3].T + T[:3, 3]), T, atol=1e-9)
+
+
+def _make_dream_dir(ep_dir, panda, dst):
+    ep = load_episode(ep_dir, panda.joint_names)
+    with open(os.path.join(ep_dir, "ground_truth.json")) as f:
+        T = np.asarray(json.load(f)["T_cam_base"])
+    os.makedirs(dst)
+    intr = ep.intrinsics
+    with open(os.path.join(dst, "_camera_settings.json"), "w") as f:
+        json.dump({"camera_settings": [{"intrinsic_settings": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy}, "captured_image_size": {"width": intr.width, "height": intr.height}}]}, f)
+    kp = panda.keypoint_set("dream")
+    for i in range(len(ep)):
+        pts = panda.keypoints(torch.tensor(ep.joints[i : i + 1]), "dream")[0].numpy()
+        cam = (pts @ T[:3, :3].T + T[:3, 3]) * 100.0  # NDDS: centimetres
+        frame = {
+            "objects": [{"class": "panda", "keypoints": [{"name": n, "location": c.tolist(), "projected_location": [0, 0]} for n, c in zip(kp.names, cam)]}],
+            "sim_state": {"joints": [{"name": n, "position": float(v)} for n, v in zip(panda.joint_names, ep.joints[i])]},
+        }
+        with open(os.path.join(dst, f"{i:06d}.json"), "w") as f:
+            json.dump(frame, f)
+        shutil.copyfile(ep.image_path(i), os.path.join(dst, f"{i:06d}.rgb.jpg"))
+    return ep, T
+
+
+def test_dream_directory(synthetic_episode, panda, tmp_path):
+    ep, T = _make_dream_dir(synthetic_episode, panda, str(tmp_path / "dream"))
+    info = convert(str(tmp_path / "dream"), "dream", str(tmp_path / "ep"), panda)
+    assert info["frames"] == len(ep) and info["ground_truth"]
+    back = load_episode(str(tmp_path / "ep"), panda.joint_names)
+    assert np.allclose(back.joints, ep.joints, atol=1e-7)
+    with open(tmp_path / "ep" / "ground_truth.json") as f:
+        T_back = np.asarray(json.load(f)["T_cam_base"])
+    assert np.allclose(T_back, T, atol=1e-6)
+
+
+def test_plain_folder(synthetic_episode, panda, tmp_path):
+    ep = load_episode(synthetic_episode, panda.joint_names)
+    src = tmp_path / "plain"
+    src.mkdir()
+    for i in range(len(ep)):
+        shutil.copyfile(ep.image_path(i), src / f"f{i:03d}.jpg")
+        np.savetxt(src / f"f{i:03d}.txt", ep.joints[i])
+    np.savetxt(src / "K.txt", ep.intrinsics.K)
+    convert(str(src), "folder", str(tmp_path / "ep"), panda)
+    back = load_episode(str(tmp_path / "ep"), panda.joint_names)
+    assert np.allclose(back.joints, ep.joints, atol=1e-6) and back.intrinsics == ep.intrinsics
+    os.remove(src / "f001.txt")
+    with pytest.raises(InputError, match="no joint file"):
+        convert(str(src), "folder", str(tmp_path / "ep2"), panda)
+    with pytest.raises(InputError, match="unknown format"):
+        convert(str(src), "bogus", str(tmp_path / "ep3"), panda)
