@@ -82,7 +82,7 @@ def calibrate_cmd(
     out: Path = typer.Option(..., help="Output folder for calibration.json and overlays."),
     mode: str = typer.Option("batch", help="batch (pool all frames, the paper's) or single (per frame, combined)."),
     model: Optional[Path] = typer.Option(None, help="Keypoint model .safetensors (default: the built-in one)."),
-    visibility: str = typer.Option("builtin", help="builtin | none"),
+    visibility: str = typer.Option("builtin", help="builtin | none | clip:ADAPTERS (from `ctrnetx train visibility`)."),
     confidence: float = typer.Option(0.3, help="Minimum heatmap peak for a keypoint to be used."),
     overlays: int = typer.Option(12, help="Overlay PNGs to write (evenly spaced frames)."),
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
@@ -199,6 +199,59 @@ def train_keypoints_cmd(
     metrics = train_keypoints(cfg)
     typer.echo(json.dumps(metrics, indent=1))
     typer.echo(f"model: {out / 'best.safetensors'}")
+
+
+@train_app.command("visibility")
+def train_visibility_cmd(
+    clip: Path = typer.Option(..., help="Local CLIP checkpoint folder (save_pretrained layout, with tokenizer)."),
+    out: Path = typer.Option(..., help="Folder for the LoRA adapters and thresholds."),
+    data: Optional[list[Path]] = typer.Option(None, help="Synthetic dataset folder(s) with part labels."),
+    labels: Optional[Path] = typer.Option(None, help="CSV image,part,visible for your own frames."),
+    shots: int = typer.Option(16, help="Frames per part and class."),
+    epochs: int = typer.Option(20, help="Passes over the shots."),
+    robot: str = typer.Option("panda", help="Robot whose parts are classified."),
+    seed: int = typer.Option(0, help="Random seed."),
+) -> None:
+    """Few-shot train the CLIP + LoRA part-visibility classifier (use with --visibility clip:OUT)."""
+    from ctrnetx.robot import load_robot
+    from ctrnetx.train.visibility import frames_from_csv, frames_from_datasets, train_clip_visibility
+
+    parts = list(load_robot(robot).part_names)
+    if labels:
+        frames = frames_from_csv(str(labels), parts)
+    elif data:
+        frames = frames_from_datasets([str(d) for d in data], parts)
+    else:
+        raise InputError("give --data (synthetic datasets) or --labels (a CSV of your frames)")
+    info = train_clip_visibility(str(clip), frames, parts, str(out), shots, epochs, seed=seed)
+    typer.echo(json.dumps(info, indent=1))
+    typer.echo(f"adapters: {out}  (calibrate with --visibility clip:{out})")
+
+
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print tables.")
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("visibility")
+def bench_visibility_cmd(
+    data: list[Path] = typer.Option(..., help="Synthetic dataset(s) to draw the shots from."),
+    test: list[Path] = typer.Option(..., help="Held-out synthetic dataset(s) to score on."),
+    shots: list[int] = typer.Option([0, 4, 8, 16, 32], help="Shot counts (repeat the option)."),
+    seeds: int = typer.Option(3, help="Random draws of the shots."),
+    model: Optional[Path] = typer.Option(None, help="Keypoint model for the builtin method."),
+    clip: Optional[Path] = typer.Option(None, help="Local CLIP checkpoint; adds the CLIP + LoRA rows."),
+    robot: str = typer.Option("panda", help="Robot whose parts are classified."),
+) -> None:
+    """Few-shot part-visibility accuracy per part: builtin head, CNN probe, CLIP + LoRA."""
+    from ctrnetx.robot import load_robot
+    from ctrnetx.train.visibility import frames_from_datasets
+    from ctrnetx.train.visibility_bench import run_harness, summarize
+
+    parts = list(load_robot(robot).part_names)
+    rows = run_harness(frames_from_datasets([str(d) for d in data], parts), frames_from_datasets([str(d) for d in test], parts), parts, list(shots), seeds, str(model) if model else None, str(clip) if clip else None)
+    typer.echo(summarize(rows, parts))
+    if not clip:
+        typer.echo("(CLIP + LoRA rows need --clip PATH: no pretrained CLIP weights ship with ctrnetx)")
 
 
 def parse_size(size: str) -> tuple[int, int]:

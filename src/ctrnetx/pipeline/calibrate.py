@@ -66,12 +66,16 @@ def _in_frame(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray:
     return (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < h - 0.5)
 
 
-def run_detection(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, progress: bool = True) -> Detections:
-    """Detect keypoints on every frame, checking each image against the intrinsics."""
+def run_detection(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, progress: bool = True, part_classifier=None) -> Detections:
+    """Detect keypoints on every frame, checking each image against the intrinsics.
+
+    With `part_classifier` (a CLIP part classifier), its probabilities replace the network's
+    part head, reordered to the network's part names (parts it does not know count as visible).
+    """
     n = len(episode)
     bar = tqdm(total=n, desc="detect", unit="frame", disable=None if progress else True)
     try:
-        return _detect_all(model, episode, cfg, bar)
+        return _detect_all(model, episode, cfg, bar, part_classifier)
     except InputError:
         bar.leave = False  # erase the bar so the error stays one line
         raise
@@ -79,7 +83,7 @@ def run_detection(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, 
         bar.close()
 
 
-def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, bar) -> Detections:
+def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, bar, part_classifier=None) -> Detections:
     intr = episode.intrinsics
     parts = []
     n = len(episode)
@@ -93,7 +97,12 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
                     f"{intr.width}x{intr.height}; fix camera.json or the images"
                 )
             imgs.append(img)
-        parts.append(detect(model, imgs, cfg.decoder))
+        d = detect(model, imgs, cfg.decoder)
+        if part_classifier is not None:
+            prob = part_classifier.predict(imgs)
+            names = part_classifier.cfg.part_names
+            d.part_prob = np.stack([prob[:, names.index(p)] if p in names else np.ones(len(imgs)) for p in model.cfg.part_names], 1)
+        parts.append(d)
         bar.update(len(imgs))
     return Detections(*(np.concatenate([getattr(d, f) for d in parts]) for f in ("uv", "confidence", "part_prob", "mask_prob")))
 
@@ -160,19 +169,34 @@ def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: Calibrati
     """Estimate `T_cam_base` for an episode (see the module docstring)."""
     if cfg.mode not in MODES:
         raise InputError(f"unknown mode '{cfg.mode}': use batch or single")
-    parse_source(cfg.visibility)
+    source, adapters = parse_source(cfg.visibility)
+    classifier = None
+    if source == "clip":
+        from ctrnetx.models.clip_visibility import load_classifier
+
+        classifier = load_classifier(None, adapters)
+        unknown = [p for p in classifier.cfg.part_names if p not in robot.part_names]
+        if unknown:
+            raise InputError(f"the CLIP adapters classify parts {unknown} that robot '{robot.name}' does not have")
     if model.cfg.keypoint_set not in robot.keypoint_set_names:
         raise InputError(f"the model predicts keypoint set '{model.cfg.keypoint_set}', which robot '{robot.name}' does not define")
     kps = robot.keypoint_set(model.cfg.keypoint_set)
     if list(kps.names) != list(model.cfg.keypoint_names):
         raise InputError(f"the model was trained for other keypoints than robot '{robot.name}' defines in set '{kps.name}'; use a model trained for this robot")
-    det = run_detection(model, episode, cfg, progress)
-    return calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg)
+    det = run_detection(model, episode, cfg, progress, classifier)
+    thresholds = None
+    if classifier is not None and classifier.cfg.thresholds:
+        by_part = dict(zip(classifier.cfg.part_names, classifier.cfg.thresholds))
+        thresholds = [by_part.get(p, 0.0) for p in model.cfg.part_names]
+    return calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds)
 
 
-def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: CalibrationConfig) -> Calibration:
-    """The geometric half of `calibrate`: visibility decisions, PnP, re-selection, uncertainty."""
-    source = parse_source(cfg.visibility)
+def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: CalibrationConfig, part_thresholds: list[float] | None = None) -> Calibration:
+    """The geometric half of `calibrate`: visibility decisions, PnP, re-selection, uncertainty.
+
+    `part_thresholds` (one per part) override `cfg.part_threshold` (CLIP adapters carry their own).
+    """
+    source, _ = parse_source(cfg.visibility)
     kps = robot.keypoint_set(keypoint_set)
     intr = episode.intrinsics
     K = intr.K
@@ -180,7 +204,8 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     w, h = intr.width, intr.height
     thr = cfg.reprojection_threshold * float(np.hypot(w, h))
     kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name).numpy()
-    vis = decide(source, part_names, det.part_prob, list(kps.parts), det.confidence, cfg.part_threshold, cfg.confidence_threshold)
+    thr_parts = part_thresholds if part_thresholds is not None else cfg.part_threshold
+    vis = decide(source, part_names, det.part_prob, list(kps.parts), det.confidence, thr_parts, cfg.confidence_threshold)
     T_frames: list[np.ndarray | None] = [None] * len(episode)
     reasons: list[str | None] = [None] * len(episode)
     used = np.zeros_like(vis.keypoint_ok)

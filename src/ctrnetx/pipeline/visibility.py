@@ -1,8 +1,8 @@
 """Which keypoints to trust in each frame: part visibility decisions plus a confidence threshold.
 
 Visibility sources: `builtin` (the keypoint network's part-visibility head), `none` (every part
-counts as visible; only the confidence threshold selects). A CLIP + LoRA classifier plugs in as
-another source producing the same `(T, P)` probabilities.
+counts as visible; only the confidence threshold selects), `clip:ADAPTERS` (a CLIP + LoRA
+classifier trained with `ctrnetx train visibility`, with its own per-part thresholds).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 
 from ctrnetx.errors import InputError
 
-SOURCES = ("builtin", "none")
+SOURCES = ("builtin", "none", "clip")
 
 
 @dataclass
@@ -26,22 +26,26 @@ class VisibilityDecision:
     keypoint_ok: np.ndarray
 
 
-def parse_source(spec: str) -> str:
-    if spec in SOURCES:
-        return spec
-    if spec.startswith("clip:"):
-        raise InputError("--visibility clip:PATH is not available in this version; use builtin or none")
-    raise InputError(f"unknown visibility source '{spec}': use builtin or none")
+def parse_source(spec: str) -> tuple[str, str | None]:
+    """`builtin` | `none` | `clip:ADAPTERS` -> (source, adapters folder or None)."""
+    if spec in ("builtin", "none"):
+        return spec, None
+    if spec.startswith("clip:") and len(spec) > 5:
+        return "clip", spec[5:]
+    raise InputError(f"unknown visibility source '{spec}': use builtin, none or clip:ADAPTERS_FOLDER")
 
 
-def decide(source: str, part_names: list[str], part_prob: np.ndarray, keypoint_parts: list[str], confidence: np.ndarray, part_threshold: float, confidence_threshold: float) -> VisibilityDecision:
-    """Combine part visibility with keypoint confidences `(T, K)` into per-keypoint decisions."""
+def decide(source: str, part_names: list[str], part_prob: np.ndarray, keypoint_parts: list[str], confidence: np.ndarray, part_threshold, confidence_threshold: float) -> VisibilityDecision:
+    """Combine part visibility `(T, P)` with keypoint confidences `(T, K)` into per-keypoint decisions.
+
+    `part_threshold`: one number or one per part.
+    """
     T = confidence.shape[0]
     if source == "none":
         prob = np.ones((T, len(part_names)))
     else:
         prob = part_prob
-    visible = prob >= part_threshold
+    visible = prob >= np.broadcast_to(np.asarray(part_threshold, dtype=np.float64), (len(part_names),))[None, :]
     col = [part_names.index(p) if p in part_names else -1 for p in keypoint_parts]
     part_ok = np.stack([visible[:, c] if c >= 0 else np.ones(T, dtype=bool) for c in col], 1)
     return VisibilityDecision(part_names, prob, visible, part_ok & (confidence >= confidence_threshold))
