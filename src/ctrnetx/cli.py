@@ -254,6 +254,20 @@ def bench_visibility_cmd(
         typer.echo("(CLIP + LoRA rows need --clip PATH: no pretrained CLIP weights ship with ctrnetx)")
 
 
+@bench_app.command("pose")
+def bench_pose_cmd(
+    cache: Path = typer.Option(Path("bench_data"), help="Where the fixed-seed benchmark episodes are generated (once)."),
+    episodes: int = typer.Option(6, help="Episodes per set."),
+    frames: int = typer.Option(30, help="Frames per episode."),
+    model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
+) -> None:
+    """CtRNet-style vs CtRNet-X (single, batch) vs ours vs the oracle floor, one table."""
+    from ctrnetx.pipeline.bench_pose import format_table, run_bench
+
+    res = run_bench(str(cache), episodes, frames, str(model) if model else None)
+    typer.echo(format_table(res["rows"]))
+
+
 def parse_size(size: str) -> tuple[int, int]:
     """'WxH' -> (W, H); raises `InputError` otherwise."""
     try:

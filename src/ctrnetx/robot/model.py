@@ -200,17 +200,6 @@ class Robot:
         off = torch.as_tensor(kps.offsets, dtype=T.dtype, device=T.device)
         return (T[..., :3, :3] @ off.unsqueeze(-1)).squeeze(-1) + T[..., :3, 3]
 
-    def part_of_link(self, link: str) -> str | None:
-        if self.home_joint_values is not None and len(self.home_joint_values) != len(self.joint_names):
-            raise InputError(f"robot '{self.name}': home_joint_values needs {len(self.joint_names)} values")
-        for ln in (*self.tool_links, *([self.flange_link] if self.flange_link else [])):
-            if ln not in self.link_names:
-                raise InputError(f"robot '{self.name}': tool/flange link '{ln}' is not in the URDF")
-        for part, plinks in self.parts.items():
-            if link in plinks:
-                return part
-        return None
-
     def meshes(self, link: str) -> list[VisualMesh]:
         """Visual meshes of a link (file, `T_link_mesh`, scale), for rendering."""
         return self.urdf.links[link].visuals
