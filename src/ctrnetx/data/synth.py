@@ -29,6 +29,7 @@ class LabelConfig:
     part_min_pixels: int = 40  # at 320x240; scaled with the image area
     part_min_fraction: float = 0.04  # of the part's unoccluded, unclipped area
     aux_scale: int = 6  # wide render: focal / aux_scale at half resolution (3x the field of view)
+    aux_max_faces: int = 400  # mesh budget of that wide render
 
 
 @dataclass
@@ -66,6 +67,10 @@ class SampleMaker:
         self.robot = robot
         self.cfg = cfg
         self.renderer = SyntheticRenderer(robot, robot.urdf.source_path, cfg.render)
+        # part areas come from a second, coarse copy of the robot alone: rendering cost follows the
+        # triangle count, not the resolution, so a coarse mesh makes this pass cheap
+        coarse = RenderSettings(cfg.render.near_m, cfg.render.far_m, cfg.labels.aux_max_faces, cfg.render.cache_dir)
+        self.aux_renderer = SyntheticRenderer(robot, robot.urdf.source_path, coarse, num_props=0)
         self.photos = list_photos(cfg.randomization.background.photo_dir)
         self._tex_dir = tempfile.mkdtemp(prefix="ctrnetx-tex-")
         tex_rng = np.random.default_rng(12345)
@@ -137,8 +142,10 @@ class SampleMaker:
         elif u < ap.p_hide_tool + ap.p_stand_in_tool and self.robot.flange_link:
             scene.tool_mode = "stand_in"
         for link in self.robot.tool_links:
-            if scene.tool_mode != "original":
+            hidden = scene.tool_mode != "original"
+            if hidden:
                 self.renderer.set_link_appearance(link, hidden=True)
+            self.aux_renderer.set_link_appearance(link, rgba=(1, 1, 1, 1), hidden=hidden)
         if scene.tool_mode == "stand_in":
             color = (*random_color(rng), 1.0)
             body_h = rng.uniform(0.03, 0.09)
@@ -190,6 +197,7 @@ class SampleMaker:
         cfg = self.cfg
         extra = {name: scene.tool_opening for name in self._tool_joints}
         self.renderer.set_joints(q, extra)
+        self.aux_renderer.set_joints(q, extra)
         T_base_link = self.robot.forward_kinematics(torch.as_tensor(q[None], dtype=torch.float64), extra)
         if scene.stand_in:
             T_flange = T_base_link[0, self.robot.link_index(self.robot.flange_link)].numpy()
@@ -223,9 +231,7 @@ class SampleMaker:
         W, H = max(8, intr.width // 2), max(8, intr.height // 2)
         s = lc.aux_scale
         aux = Intrinsics(intr.fx / s, intr.fy / s, W / 2 - 0.5 + (intr.cx - intr.width / 2 + 0.5) / s, H / 2 - 0.5 + (intr.cy - intr.height / 2 + 0.5) / s, W, H)
-        saved = self.renderer.stash_props()
-        seg = self.renderer.render(aux, scene.T_cam_base, rgb=False).seg
-        self.renderer.restore_props(saved)
+        seg = self.aux_renderer.render(aux, scene.T_cam_base, rgb=False).seg
         px_area = (intr.fx / aux.fx) * (intr.fy / aux.fy)
         return {part: float(np.isin(seg, [self.robot.link_index(ln) for ln in links]).sum() * px_area) for part, links in self.robot.parts.items()}
 
@@ -254,3 +260,4 @@ class SampleMaker:
 
     def close(self) -> None:
         self.renderer.close()
+        self.aux_renderer.close()

@@ -130,19 +130,6 @@ class SyntheticRenderer:
             self.place_prop(prop, None)
         self._tool_seg.clear()
 
-    def stash_props(self) -> list:
-        """Hide the table and distractors (not tool parts), returning what `restore_props` needs."""
-        saved = []
-        for prop in [self.table, *self.props]:
-            pos, orn = pb.getBasePositionAndOrientation(prop.body, physicsClientId=self.client)
-            saved.append((prop.body, pos, orn))
-            pb.resetBasePositionAndOrientation(prop.body, [0, 0, -100], [0, 0, 0, 1], physicsClientId=self.client)
-        return saved
-
-    def restore_props(self, saved: list) -> None:
-        for body, pos, orn in saved:
-            pb.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.client)
-
     def attach_tool_part(self, prop: _Prop, T_world_prop: np.ndarray, link: str, rgba=(0.2, 0.2, 0.2, 1.0), texture: str | None = None) -> None:
         """Show a prop as part of the robot: its pixels are labelled as `link` (a stand-in tool)."""
         self.place_prop(prop, T_world_prop, rgba, texture)
