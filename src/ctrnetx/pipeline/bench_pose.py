@@ -1,0 +1,113 @@
+"""`ctrnetx bench pose`: fixed-seed benchmark episodes and the paper's comparison in one table.
+
+Sets (generated once into the cache folder, same seeds every time):
+- `full`: cameras that see the whole robot (DREAM-like);
+- `partial`: close cameras, parts leave the frame; scored separately as `partial-in-view`
+  (every frame shows some part) and `partial-in-out` (the robot leaves the view at times).
+
+Variants run on the same detections where they can:
+- `ctrnet-style`: soft-argmax decoding, single frame, no visibility (the CtRNet pipeline);
+- `ctrnetx-single`, `ctrnetx-batch`: DARK, part visibility, single frame or pooled (CtRNet-X);
+- `ctrnetx-batch+reselect`: ours, re-selecting keypoints from the first estimate;
+- `oracle`: batch PnP on ground-truth 2D keypoints with 1.5 px noise (the floor of the method).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import os
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ctrnetx.data.episode import load_episode
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+from ctrnetx.eval.episode_eval import load_ground_truth
+from ctrnetx.eval.metrics import add_error, summarize_add
+from ctrnetx.eval.report import markdown_table
+from ctrnetx.models.store import load_model
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection
+from ctrnetx.pipeline.detect import Detections
+from ctrnetx.robot.spec import load_robot
+
+VARIANTS = {
+    "ctrnet-style": dict(decoder="soft_argmax", mode="single", visibility="none", reselect=False),
+    "ctrnetx-single": dict(decoder="dark", mode="single", visibility="builtin", reselect=False),
+    "ctrnetx-batch": dict(decoder="dark", mode="batch", visibility="builtin", reselect=False),
+    "ctrnetx-batch+reselect": dict(decoder="dark", mode="batch", visibility="builtin", reselect=True),
+}
+
+
+def make_sets(cache: str, episodes: int, frames: int, width: int = 320, height: int = 240) -> dict[str, str]:
+    out = {}
+    for name, p_partial, seed in (("full", 0.0, 1001), ("partial", 1.0, 1002)):
+        folder = os.path.join(cache, f"{name}_{episodes}x{frames}_{width}x{height}")
+        cfg = dataclasses.replace(config_from_options("episode", width, height, frames), p_episode_partial=p_partial)
+        generate(SynthJob(folder, episodes, seed=seed, workers=2), cfg, progress=False)
+        out[name] = folder
+    return out
+
+
+def _oracle(ep, gt, robot, kp_set, noise_px, rng) -> Detections:
+    T = np.asarray(gt["T_cam_base"])
+    pts = robot.keypoints(torch.as_tensor(ep.joints), kp_set).numpy()
+    c = pts @ T[:3, :3].T + T[:3, 3]
+    uv = np.stack([ep.intrinsics.fx * c[..., 0] / c[..., 2] + ep.intrinsics.cx, ep.intrinsics.fy * c[..., 1] / c[..., 2] + ep.intrinsics.cy], -1)
+    vis = np.array([[i and not o for i, o in zip(fr["keypoints"][kp_set]["in_frame"], fr["keypoints"][kp_set]["occluded"])] for fr in gt["frames"]])
+    return Detections(uv + rng.normal(0, noise_px, uv.shape), np.where(vis, 1.0, 0.0), np.ones((len(ep), len(robot.part_names))), np.zeros((len(ep), 1, 1)))
+
+
+def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str | None = None, progress: bool = True) -> dict:
+    sets = make_sets(cache, episodes, frames)
+    robot = load_robot("panda")
+    model = load_model(model_path)
+    kp_set = model.cfg.keypoint_set
+    results: dict[str, dict[str, list]] = {}
+    timing: dict[str, list[float]] = {}
+    rng = np.random.default_rng(0)
+    for set_name, folder in sets.items():
+        eps = sorted(glob.glob(os.path.join(folder, "episodes", "episode_*[0-9]")))
+        for ep_dir in tqdm(eps, desc=f"bench {set_name}", disable=None if progress else True):
+            ep = load_episode(ep_dir, robot.joint_names)
+            gt = load_ground_truth(ep_dir)
+            T_true = np.asarray(gt["T_cam_base"])
+            group = set_name
+            if set_name == "partial":
+                in_view = all(any(p["visible"] for p in fr["parts"].values()) for fr in gt["frames"])
+                group = "partial-in-view" if in_view else "partial-in-out"
+            eval_pts = robot.keypoints(torch.as_tensor(ep.joints), "dream").numpy()
+            dets = {}
+            for dec in ("soft_argmax", "dark"):
+                t0 = time.perf_counter()
+                dets[dec] = run_detection(model, ep, CalibrationConfig(decoder=dec), progress=False)
+                timing.setdefault(f"detect-{dec}", []).append((time.perf_counter() - t0) / len(ep))
+            runs = {name: (dets[v["decoder"]], CalibrationConfig(bootstrap=0, **v)) for name, v in VARIANTS.items()}
+            runs["oracle"] = (_oracle(ep, gt, robot, kp_set, 1.5, rng), CalibrationConfig(mode="batch", visibility="none", bootstrap=0, confidence_threshold=0.5))
+            for name, (det, cfg) in runs.items():
+                t0 = time.perf_counter()
+                cal = calibrate_from_detections(ep, robot, kp_set, list(model.cfg.part_names), det, cfg)
+                timing.setdefault(name, []).append((time.perf_counter() - t0) / len(ep))
+                for i, fr in enumerate(cal.frames):
+                    T = cal.T_cam_base if cfg.mode == "batch" else (np.asarray(fr["T_cam_base"]) if fr.get("T_cam_base") is not None else None)
+                    results.setdefault(group, {}).setdefault(name, []).append(add_error(T, T_true, eval_pts[i]))
+    table = []
+    for group, by_variant in results.items():
+        for name, adds in by_variant.items():
+            s = summarize_add(adds)
+            det_ms = 0.0 if name == "oracle" else 1000 * np.mean(timing[f"detect-{VARIANTS[name]['decoder']}"])
+            table.append({
+                "set": group, "variant": name, "frames": s["frames"], "auc": f"{s['auc_add'] * 100:.1f}",
+                "mean_add": f"{s['mean_add_m'] * 1000:.1f}", "median_add": f"{s['median_add_m'] * 1000:.1f}",
+                "success": f"{s['success_rate'] * 100:.0f}%", "ms_per_frame": f"{det_ms + 1000 * np.mean(timing[name]):.1f}",
+            })
+    return {"sets": sets, "rows": table}
+
+
+def format_table(rows: list[dict]) -> str:
+    return markdown_table(rows, [("set", "set"), ("variant", "variant"), ("frames", "frames"), ("auc", "AUC ADD"), ("mean_add", "mean ADD mm"), ("median_add", "median ADD mm"), ("success", "success"), ("ms_per_frame", "ms / frame")])
+
+
+__all__ = ["format_table", "run_bench"]
