@@ -86,11 +86,12 @@ def calibrate_cmd(
     confidence: float = typer.Option(0.3, help="Minimum heatmap peak for a keypoint to be used."),
     overlays: int = typer.Option(12, help="Overlay PNGs to write (evenly spaced frames)."),
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
+    refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
-    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence)
+    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine)
     res = calibrate_episode(str(episode), str(out), str(model) if model else None, cfg, overlays=overlays, video=video)
     _print_calibration(res)
     typer.echo(f"wrote {out / 'calibration.json'}")
@@ -107,6 +108,9 @@ def _print_calibration(res: dict) -> None:
         f"frames used {res['frames_used']}/{res['frames_total']}, keypoints used {res['keypoints_used']}, "
         f"reprojection error {rep.get('mean', float('nan')):.2f} px (mean)"
     )
+    if "refine" in res:
+        r = res["refine"]
+        typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")
     if "std_translation_m" in unc:
         typer.echo(f"uncertainty (1 sigma): translation {unc['std_translation_m'] * 1000:.1f} mm, rotation {unc['std_rotation_deg']:.2f} deg (Jacobian)"
                    + (f"; bootstrap {unc['bootstrap_std_translation_m'] * 1000:.1f} mm, {unc['bootstrap_std_rotation_deg']:.2f} deg" if "bootstrap_std_translation_m" in unc else ""))

@@ -43,6 +43,7 @@ class CalibrationConfig:
     reselect_min_confidence: float = 0.1
     bootstrap: int = 30
     batch_size: int = 8
+    refine: bool = False  # render-and-compare refinement against the predicted masks (slow)
 
 
 @dataclass
@@ -188,7 +189,14 @@ def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: Calibrati
     if classifier is not None and classifier.cfg.thresholds:
         by_part = dict(zip(classifier.cfg.part_names, classifier.cfg.thresholds))
         thresholds = [by_part.get(p, 0.0) for p in model.cfg.part_names]
-    return calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds)
+    cal = calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds)
+    if cfg.refine and cal.T_cam_base is not None:
+        from ctrnetx.pipeline.refine import refine_pose
+
+        T, record = refine_pose(robot, cal.T_cam_base, episode.joints, det.mask_prob, episode.intrinsics)
+        cal.summary["refine"] = {**record, "T_cam_base_before": cal.T_cam_base.tolist()}
+        cal.T_cam_base = T
+    return cal
 
 
 def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: CalibrationConfig, part_thresholds: list[float] | None = None) -> Calibration:

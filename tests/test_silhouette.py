@@ -1,0 +1,73 @@
+"""Differentiable silhouettes against pybullet, gradients against finite differences, and
+recovering a perturbed pose by matching silhouettes."""
+
+import numpy as np
+import pytest
+import torch
+
+from ctrnetx.geometry import Intrinsics
+from ctrnetx.geometry.se3 import axis_angle_to_matrix, make_transform, rotation_angle_deg
+from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, render_silhouette, soft_silhouette
+from ctrnetx.render.synthetic import RenderSettings, SyntheticRenderer
+
+Q = np.array([[0.2, -0.6, 0.1, -2.2, 0.1, 1.7, 0.6]])
+T_CAM_BASE = np.array([[0, -1, 0, 0.05], [0, 0, -1, 0.45], [1, 0, 0, 1.8], [0, 0, 0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def meshes(panda):
+    return RobotMeshes(panda, SilhouetteSettings())
+
+
+def test_matches_pybullet_full_meshes(panda, meshes):
+    intr = Intrinsics(150.0, 150.0, 79.5, 59.5, 160, 120)
+    r = SyntheticRenderer(panda, panda.urdf.source_path, RenderSettings(max_faces_per_mesh=0))
+    try:
+        r.set_joints(Q[0])
+        ref = r.render(intr, T_CAM_BASE, rgb=False).seg >= 0
+    finally:
+        r.close()
+    sil = render_silhouette(panda, meshes, torch.tensor(Q), torch.tensor(T_CAM_BASE), intr.K_tensor(torch.float64), 120, 160)[0].numpy() > 0.5
+    iou = (sil & ref).sum() / (sil | ref).sum()
+    assert ref.sum() > 300 and iou >= 0.95
+
+
+def test_gradient_matches_finite_differences():
+    # one triangle, soft edges: d(sum of mask)/d(vertex x) by autograd and by central differences
+    v = torch.tensor([[[-0.1, -0.1, 1.0], [0.15, -0.05, 1.0], [0.0, 0.12, 1.0]]], dtype=torch.float64, requires_grad=True)
+    f = torch.tensor([[0, 1, 2]])
+    K = torch.tensor([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]], dtype=torch.float64)
+    s = SilhouetteSettings(tau_px=1.5)
+    soft_silhouette(v, f, K, 32, 32, s).sum().backward()
+    g = v.grad.clone()
+    eps = 1e-5
+    for i, j in [(0, 0), (1, 1), (2, 0), (2, 2)]:
+        vp, vm = v.detach().clone(), v.detach().clone()
+        vp[0, i, j] += eps
+        vm[0, i, j] -= eps
+        fd = (soft_silhouette(vp, f, K, 32, 32, s).sum() - soft_silhouette(vm, f, K, 32, 32, s).sum()) / (2 * eps)
+        assert abs(fd.item() - g[0, i, j].item()) < 1e-3 * max(1.0, abs(fd.item()))
+
+
+def test_recovers_a_perturbed_pose(panda, meshes):
+    intr = Intrinsics(75.0, 75.0, 39.5, 29.5, 80, 60)
+    K = intr.K_tensor(torch.float32)
+    q = torch.tensor(Q, dtype=torch.float32)
+    T_true = torch.tensor(T_CAM_BASE, dtype=torch.float32)
+    with torch.no_grad():
+        target = render_silhouette(panda, meshes, q, T_true, K, 60, 80)
+    D = make_transform(axis_angle_to_matrix(torch.tensor([0.03, -0.04, 0.02])), torch.tensor([0.03, -0.02, 0.03]))
+    T0 = D @ T_true
+    delta = torch.zeros(6, requires_grad=True)
+    opt = torch.optim.Adam([delta], lr=5e-3)
+    for _ in range(30):
+        T = make_transform(axis_angle_to_matrix(delta[:3]), delta[3:]) @ T0
+        loss = ((render_silhouette(panda, meshes, q, T, K, 60, 80) - target) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    T = (make_transform(axis_angle_to_matrix(delta[:3]), delta[3:]) @ T0).detach()
+    err0 = (T0[:3, 3] - T_true[:3, 3]).norm().item()
+    err = (T[:3, 3] - T_true[:3, 3]).norm().item()
+    assert err < 0.5 * err0
+    assert rotation_angle_deg(T[:3, :3], T_true[:3, :3]).item() < rotation_angle_deg(T0[:3, :3], T_true[:3, :3]).item()
