@@ -57,3 +57,27 @@ def test_too_few_and_degenerate_points():
     nan = uv.copy()
     nan[:27] = np.nan
     assert "only 3" in solve_pnp(obj, nan, K).reason
+
+
+def test_gauss_newton_pnp_converges_and_is_differentiable():
+    import torch
+
+    from ctrnetx.geometry.pnp_torch import gauss_newton_pnp
+
+    obj, uv, T, _ = _scene(8)
+    P3 = torch.tensor(obj)[None]
+    P2 = torch.tensor(uv)[None]
+    Kt = torch.tensor(K)[None]
+    T_true = torch.tensor(T)[None]
+    noise = torch.eye(4, dtype=torch.float64)[None].clone()
+    noise[0, :3, 3] = torch.tensor([0.02, -0.01, 0.05])
+    out = gauss_newton_pnp(P3, P2, torch.ones(1, 8, dtype=torch.float64), Kt, noise @ T_true)
+    assert torch.allclose(out, T_true, atol=1e-8)
+    # gradients w.r.t. the 2D points and the weights through the unrolled steps
+    P2g = (P2 + 0.5 * torch.randn(P2.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))).requires_grad_(True)  # noisy: weights matter
+    Wg = torch.ones(1, 8, dtype=torch.float64, requires_grad=True)
+
+    def f(p2, w):
+        return gauss_newton_pnp(P3, p2, w, Kt, T_true, iterations=3)[..., :3, 3]
+
+    assert torch.autograd.gradcheck(f, (P2g, Wg), eps=1e-6, atol=1e-5)
