@@ -126,3 +126,21 @@ def test_bad_options(tmp_path):
     _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--regime", "bogus", "--num", "1"), "unknown regime")
     _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--size", "12by3"), "size")
     _assert_one_line_error(run_cli("robot", "no_such_robot"), "unknown robot")
+
+
+def test_calibrate_all_records_failures_and_resumes(good_episode, tmp_path, random_model):
+    root = tmp_path / "many"
+    root.mkdir()
+    shutil.copytree(good_episode, root / "a")
+    shutil.copytree(good_episode, root / "b")
+    os.remove(root / "b" / "camera.json")
+    out = tmp_path / "out"
+    r = run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model)
+    assert r.returncode == 0, r.stderr
+    with open(out / "summary.csv") as f:
+        rows = {row["episode"]: row for row in csv.DictReader(f)}
+    assert rows["b"]["status"] == "error" and "camera" in rows["b"]["reason"]
+    assert rows["a"]["status"] in ("ok", "no_pose") and (out / "a" / "calibration.json").exists()
+    before = (out / "a" / "calibration.json").stat().st_mtime_ns
+    assert run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model).returncode == 0
+    assert (out / "a" / "calibration.json").stat().st_mtime_ns == before  # skipped, not redone

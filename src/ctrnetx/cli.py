@@ -116,6 +116,23 @@ def _print_calibration(res: dict) -> None:
                    + (f"; bootstrap {unc['bootstrap_std_translation_m'] * 1000:.1f} mm, {unc['bootstrap_std_rotation_deg']:.2f} deg" if "bootstrap_std_translation_m" in unc else ""))
 
 
+@app.command("calibrate-all")
+def calibrate_all_cmd(
+    root: Path = typer.Argument(..., help="Folder holding many episodes (any depth)."),
+    out: Path = typer.Option(..., help="Output folder: one calibration.json per episode and summary.csv."),
+    mode: str = typer.Option("batch", help="batch or single."),
+    model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
+    visibility: str = typer.Option("builtin", help="builtin | none | clip:ADAPTERS"),
+    overlays: int = typer.Option(0, help="Overlay PNGs per episode."),
+) -> None:
+    """Calibrate every episode under a folder; resumable, bad episodes are recorded, not fatal."""
+    from ctrnetx.pipeline.calibrate import CalibrationConfig
+    from ctrnetx.pipeline.many import calibrate_all
+
+    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility, bootstrap=0), str(model) if model else None, overlays)
+    typer.echo(f"{r['calibrated']}/{r['episodes']} episodes calibrated ({r['failed']} without a pose); summary: {r['summary']}")
+
+
 @app.command("evaluate")
 def evaluate_cmd(
     data: Path = typer.Argument(..., help="Episode folder, or a folder of episodes, with ground_truth.json."),
