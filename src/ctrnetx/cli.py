@@ -83,7 +83,7 @@ def calibrate_cmd(
     mode: str = typer.Option("batch", help="batch (pool all frames, the paper's) or single (per frame, combined)."),
     model: Optional[Path] = typer.Option(None, help="Keypoint model .safetensors (default: the built-in one)."),
     visibility: str = typer.Option("builtin", help="builtin | none | clip:ADAPTERS (from `ctrnetx train visibility`)."),
-    confidence: float = typer.Option(0.3, help="Minimum heatmap peak for a keypoint to be used."),
+    confidence: float = typer.Option(0.1, help="Minimum heatmap peak for a keypoint to be used."),
     overlays: int = typer.Option(12, help="Overlay PNGs to write (evenly spaced frames)."),
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
     refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks."),

@@ -22,6 +22,7 @@ def save_model(model: KeypointNet, path: str, extra_metadata: dict | None = None
     meta = {"config": model.cfg.to_json(), **{k: json.dumps(v) for k, v in (extra_metadata or {}).items()}}
     tmp = path + ".tmp"
     save_file(state, tmp, metadata=meta)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 

@@ -37,8 +37,8 @@ class CalibrationConfig:
     visibility: str = "builtin"
     decoder: str = "dark"
     part_threshold: float = 0.5
-    confidence_threshold: float = 0.3
-    reprojection_threshold: float = 0.02  # RANSAC / re-selection radius, fraction of the image diagonal
+    confidence_threshold: float = 0.1  # chosen on tuning episodes (seeds 2001, 2002), not the benchmark sets
+    reprojection_threshold: float = 0.04  # RANSAC / re-selection radius, fraction of the image diagonal (tuned likewise)
     reselect: bool = True
     reselect_min_confidence: float = 0.1
     bootstrap: int = 30
