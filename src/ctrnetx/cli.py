@@ -186,6 +186,8 @@ def demo_cmd(
     e = r["errors"]
     typer.echo(f"episode: {r['episode']} ({r['frames']} frames, robot parts visible in {r['frames_with_robot']})")
     typer.echo(f"error against ground truth: ADD {e['add_m'] * 1000:.1f} mm, rotation {e['rotation_deg']:.2f} deg, translation {e['translation_m'] * 1000:.1f} mm")
+    verdict = "good" if e["add_m"] < 0.02 else ("usable" if e["add_m"] < 0.05 else "poor: the estimate is off")
+    typer.echo(f"verdict: {verdict} (ADD under 20 mm is good, under 50 mm usable; accuracy per setting: README, Benchmarks)")
     ov = r["result"].get("overlays", {})
     typer.echo(f"overlays: {os.path.join(str(out), 'calibration', 'overlays')}" + (f", video: {ov['video']}" if ov.get("video") else ""))
 
