@@ -144,3 +144,13 @@ def test_calibrate_all_records_failures_and_resumes(good_episode, tmp_path, rand
     before = (out / "a" / "calibration.json").stat().st_mtime_ns
     assert run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model).returncode == 0
     assert (out / "a" / "calibration.json").stat().st_mtime_ns == before  # skipped, not redone
+
+
+def test_demo_runs_end_to_end_with_the_shipped_model(tmp_path):
+    r = run_cli("demo", "--out", str(tmp_path / "demo"), "--frames", "6")
+    assert r.returncode == 0, r.stderr
+    assert "error against ground truth: ADD" in r.stdout and "verdict:" in r.stdout
+    with open(tmp_path / "demo" / "calibration" / "calibration.json") as f:
+        rec = json.load(f)
+    assert len(rec["frames"]) == 6 and rec["T_cam_base"] is not None
+    assert (tmp_path / "demo" / "calibration" / "overlay.mp4").exists()
