@@ -10,14 +10,13 @@ DIR is a synthetic frame dataset the model never saw (make one with a new seed:
 import argparse
 import time
 
-import numpy as np
 import torch
 
+from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.frames import FrameDataset, list_frames
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.detect import network_input_size
 from ctrnetx.train.keypoints import _collate, validate
-from ctrnetx.codecs.heatmap import HeatmapCodec
 
 
 def main() -> None:

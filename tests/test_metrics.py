@@ -1,7 +1,14 @@
 import numpy as np
 import pytest
 
-from ctrnetx.eval.metrics import add_error, auc_add, mask_iou, pck, pose_errors, summarize_add
+from ctrnetx.eval.metrics import (
+    add_error,
+    auc_add,
+    mask_iou,
+    pck,
+    pose_errors,
+    summarize_add,
+)
 
 
 def test_add_of_pure_translation():

@@ -1,7 +1,6 @@
 """Calibration logic on synthetic episodes with oracle detections (ground-truth projections plus
 noise and outliers), so the geometry is tested apart from the network."""
 
-import json
 import os
 
 import numpy as np
@@ -11,7 +10,11 @@ import torch
 from ctrnetx.data.episode import load_episode
 from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 from ctrnetx.eval.episode_eval import episode_errors, load_ground_truth
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, combine_poses
+from ctrnetx.pipeline.calibrate import (
+    CalibrationConfig,
+    calibrate_from_detections,
+    combine_poses,
+)
 from ctrnetx.pipeline.detect import Detections
 
 

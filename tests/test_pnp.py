@@ -1,6 +1,5 @@
 import cv2
 import numpy as np
-import pytest
 
 from ctrnetx.geometry.pnp import solve_pnp
 

@@ -1,9 +1,13 @@
 import numpy as np
 import pybullet as pb
-import pytest
 
 from ctrnetx.geometry import Intrinsics
-from ctrnetx.render.gl_camera import TINY_RENDERER_OFFSET_PX, gl_projection, gl_view, to_pybullet
+from ctrnetx.render.gl_camera import (
+    TINY_RENDERER_OFFSET_PX,
+    gl_projection,
+    gl_view,
+    to_pybullet,
+)
 from ctrnetx.render.synthetic import BACKGROUND, SyntheticRenderer
 
 

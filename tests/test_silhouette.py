@@ -6,8 +6,17 @@ import pytest
 import torch
 
 from ctrnetx.geometry import Intrinsics
-from ctrnetx.geometry.se3 import axis_angle_to_matrix, make_transform, rotation_angle_deg
-from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, render_silhouette, soft_silhouette
+from ctrnetx.geometry.se3 import (
+    axis_angle_to_matrix,
+    make_transform,
+    rotation_angle_deg,
+)
+from ctrnetx.render.silhouette import (
+    RobotMeshes,
+    SilhouetteSettings,
+    render_silhouette,
+    soft_silhouette,
+)
 from ctrnetx.render.synthetic import RenderSettings, SyntheticRenderer
 
 Q = np.array([[0.2, -0.6, 0.1, -2.2, 0.1, 1.7, 0.6]])

@@ -8,7 +8,12 @@ import pytest
 import torch
 
 from ctrnetx.data.io import read_mask
-from ctrnetx.data.synth_writer import SynthJob, config_from_options, frame_paths, generate
+from ctrnetx.data.synth_writer import (
+    SynthJob,
+    config_from_options,
+    frame_paths,
+    generate,
+)
 
 
 def _project(T, K, p):

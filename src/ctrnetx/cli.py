@@ -237,7 +237,11 @@ def train_visibility_cmd(
 ) -> None:
     """Few-shot train the CLIP + LoRA part-visibility classifier (use with --visibility clip:OUT)."""
     from ctrnetx.robot import load_robot
-    from ctrnetx.train.visibility import frames_from_csv, frames_from_datasets, train_clip_visibility
+    from ctrnetx.train.visibility import (
+        frames_from_csv,
+        frames_from_datasets,
+        train_clip_visibility,
+    )
 
     parts = list(load_robot(robot).part_names)
     if labels:

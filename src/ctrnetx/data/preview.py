@@ -10,7 +10,13 @@ import os
 import numpy as np
 
 from ctrnetx.data.io import read_image, read_mask, write_image
-from ctrnetx.render.draw import draw_keypoints, draw_mask_outline, image_grid, part_color, put_label
+from ctrnetx.render.draw import (
+    draw_keypoints,
+    draw_mask_outline,
+    image_grid,
+    part_color,
+    put_label,
+)
 
 
 def _tile(img: np.ndarray, robot_mask: np.ndarray, meta: dict, set_name: str, part_names: list[str]) -> np.ndarray:

@@ -15,10 +15,27 @@ import cv2
 import numpy as np
 import torch
 
-from ctrnetx.data.scenes import JointSamplingConfig, camera_full, camera_partial, sample_intrinsics
+from ctrnetx.data.scenes import (
+    JointSamplingConfig,
+    camera_full,
+    camera_partial,
+    sample_intrinsics,
+)
 from ctrnetx.geometry.intrinsics import Intrinsics
-from ctrnetx.render.randomize import Randomization, background_image, degrade_image, list_photos, procedural_image, random_color
-from ctrnetx.render.synthetic import BACKGROUND, Light, RenderSettings, SyntheticRenderer
+from ctrnetx.render.randomize import (
+    Randomization,
+    background_image,
+    degrade_image,
+    list_photos,
+    procedural_image,
+    random_color,
+)
+from ctrnetx.render.synthetic import (
+    BACKGROUND,
+    Light,
+    RenderSettings,
+    SyntheticRenderer,
+)
 from ctrnetx.robot.model import Robot
 
 

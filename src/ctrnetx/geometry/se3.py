@@ -7,7 +7,6 @@ All functions accept any leading batch shape `(..., 4, 4)` and keep dtype and de
 
 from __future__ import annotations
 
-
 import torch
 
 

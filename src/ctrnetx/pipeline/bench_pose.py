@@ -29,7 +29,11 @@ from ctrnetx.eval.episode_eval import load_ground_truth
 from ctrnetx.eval.metrics import add_error, summarize_add
 from ctrnetx.eval.report import markdown_table
 from ctrnetx.models.store import load_model
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection
+from ctrnetx.pipeline.calibrate import (
+    CalibrationConfig,
+    calibrate_from_detections,
+    run_detection,
+)
 from ctrnetx.pipeline.detect import Detections
 from ctrnetx.robot.spec import load_robot
 

@@ -9,14 +9,20 @@ from __future__ import annotations
 
 import contextlib
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-from ctrnetx.render.pybullet_quiet import pb
 
 from ctrnetx.geometry.intrinsics import Intrinsics
-from ctrnetx.render.gl_camera import TINY_RENDERER_OFFSET_PX, depth_from_buffer, gl_projection, gl_view, to_pybullet
+from ctrnetx.render.gl_camera import (
+    TINY_RENDERER_OFFSET_PX,
+    depth_from_buffer,
+    gl_projection,
+    gl_view,
+    to_pybullet,
+)
 from ctrnetx.render.mesh_cache import decimated_urdf
+from ctrnetx.render.pybullet_quiet import pb
 from ctrnetx.robot.model import Robot
 
 BACKGROUND = -1

@@ -16,7 +16,11 @@ from ctrnetx.data.io import read_image
 from ctrnetx.models.backbone import EfficientNetLite0, load_imagenet_weights
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.detect import detect
-from ctrnetx.train.visibility import LabelledFrames, few_shot_split, train_clip_visibility
+from ctrnetx.train.visibility import (
+    LabelledFrames,
+    few_shot_split,
+    train_clip_visibility,
+)
 
 
 def _features(backbone: EfficientNetLite0, paths: list[str]) -> torch.Tensor:
