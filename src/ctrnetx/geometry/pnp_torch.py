@@ -13,12 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from ctrnetx.geometry.se3 import axis_angle_to_matrix, make_transform
-
-
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(v[..., 0])
-    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1), torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+from ctrnetx.geometry.se3 import axis_angle_to_matrix, make_transform, skew
 
 
 def reprojection_residuals(T: torch.Tensor, points_3d: torch.Tensor, points_2d: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -33,7 +28,7 @@ def reprojection_residuals(T: torch.Tensor, points_3d: torch.Tensor, points_2d: 
     zero = torch.zeros_like(z)
     d_proj = torch.stack([torch.stack([fx / z, zero, -fx * x / z**2], -1), torch.stack([zero, fy / z, -fy * y / z**2], -1)], -2)  # (B, N, 2, 3)
     eye = torch.eye(3, dtype=T.dtype, device=T.device).expand(pc.shape[:-1] + (3, 3))
-    d_pc = torch.cat([-_skew(pc), eye], -1)  # (B, N, 3, 6)
+    d_pc = torch.cat([-skew(pc), eye], -1)  # (B, N, 3, 6)
     return r, d_proj @ d_pc
 
 

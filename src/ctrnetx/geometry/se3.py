@@ -39,7 +39,8 @@ def transform_points(T_a_b: torch.Tensor, p_b: torch.Tensor) -> torch.Tensor:
     return p_b @ R.transpose(-1, -2) + t.unsqueeze(-2)
 
 
-def _skew(v: torch.Tensor) -> torch.Tensor:
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """Cross-product matrices `(..., 3, 3)` of vectors `(..., 3)`: `skew(a) @ b == a x b`."""
     zero = torch.zeros_like(v[..., 0])
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
     return torch.stack(
@@ -63,7 +64,7 @@ def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     theta = torch.sqrt(theta2_safe)
     a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
     b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2_safe)
-    K = _skew(rotvec)
+    K = skew(rotvec)
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand(K.shape)
     return eye + a * K + b * (K @ K)
 
