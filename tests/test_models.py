@@ -56,3 +56,16 @@ def test_load_errors(tmp_path):
     bad.write_bytes(b"not a model")
     with pytest.raises(InputError, match="cannot read model"):
         load_model(str(bad))
+
+
+def test_init_from_model_copies_heatmaps_by_keypoint_name():
+    from ctrnetx.train.keypoints import init_from_model
+
+    source = KeypointNet(_tiny_cfg(), pretrained=False)
+    grown_cfg = KeypointNetConfig(keypoint_names=["c", "new", "a"], part_names=["base", "end_effector"], input_width=96, input_height=64)
+    grown = KeypointNet(grown_cfg, pretrained=False)
+    assert init_from_model(grown, source) == 2
+    w_src, w_new = source.heatmap_head.weight, grown.heatmap_head.weight
+    assert torch.equal(w_new[0], w_src[2]) and torch.equal(w_new[2], w_src[0])
+    assert not torch.equal(w_new[1], w_src[1])
+    assert torch.equal(grown.mask_head.weight, source.mask_head.weight)

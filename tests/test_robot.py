@@ -110,3 +110,17 @@ def test_bad_inputs(panda, tmp_path):
         load_robot(str(cyc))
     with pytest.raises(InputError, match="no keypoint set"):
         panda.keypoint_set("nope")
+
+
+def test_dense_set_includes_ctrnetx_then_the_arm(panda):
+    dense, base = panda.keypoint_set("dense"), panda.keypoint_set("ctrnetx")
+    assert dense.names[: len(base)] == base.names
+    assert np.allclose(dense.offsets[: len(base)], base.offsets)
+    assert dense.parts.count("arm") == 12 and len(dense) == 27
+    assert not set(dense.links) & set(panda.tool_links)
+
+
+def test_include_of_an_unknown_set_is_refused():
+    spec = {"keypoint_sets": {"a": {"include": ["nope"]}}}
+    with pytest.raises(InputError, match="includes 'nope'"):
+        robot_from_urdf_model(parse_urdf(TWO_LINK), spec)

@@ -118,3 +118,40 @@ def test_episode_is_a_canonical_episode(tmp_path, panda):
         gt = json.load(f)
     assert len(gt["frames"]) == 6 and np.asarray(gt["T_cam_base"]).shape == (4, 4)
     assert not any(n.endswith(".tmp") for n in os.listdir(os.path.join(out, "episodes")))
+
+
+def test_derived_labels_of_a_stored_set_agree_with_the_stored_ones(partial_set, panda):
+    from ctrnetx.data.relabel import derive_keypoint_labels
+
+    out, _ = partial_set
+    stored_visible = derived_visible = 0
+    for i in range(12):
+        _, seg_p, meta_p = frame_paths(out, i)
+        with open(meta_p) as f:
+            meta = json.load(f)
+        got = derive_keypoint_labels(panda, meta, read_mask(seg_p), "ctrnetx")
+        kp = meta["keypoints"]["ctrnetx"]
+        assert got["in_frame"] == kp["in_frame"]
+        inside = np.asarray(kp["in_frame"])
+        assert np.allclose(np.asarray(got["uv"])[inside], np.asarray(kp["uv"])[inside], atol=1e-3)
+        vis_stored = inside & ~np.asarray(kp["occluded"])
+        vis_derived = inside & ~np.asarray(got["occluded"])
+        # without depth, only self-occlusion on the same link can be missed, never the reverse
+        assert np.mean(vis_derived[vis_stored]) > 0.95 if vis_stored.any() else True
+        stored_visible += int(vis_stored.sum())
+        derived_visible += int(vis_derived.sum())
+    assert stored_visible > 0 and derived_visible >= stored_visible
+
+
+def test_frame_dataset_labels_a_set_the_data_was_not_made_with(partial_set, panda):
+    from ctrnetx.data.frames import FrameDataset, list_frames
+
+    out, _ = partial_set
+    ds = FrameDataset(list_frames([out]), "dense", list(panda.part_names), (160, 120))
+    item = ds[0]
+    assert item["uv"].shape == (27, 2)
+    with open(frame_paths(out, 0)[2]) as f:
+        meta = json.load(f)
+    stored = np.asarray(meta["keypoints"]["ctrnetx"]["uv"])
+    inside = np.asarray(meta["keypoints"]["ctrnetx"]["in_frame"])
+    assert np.allclose(item["uv"][:12].numpy()[inside], stored[inside], atol=1e-3)  # dense starts with ctrnetx

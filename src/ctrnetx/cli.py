@@ -207,17 +207,20 @@ def train_keypoints_cmd(
     size: str = typer.Option("256x192", help="Network input size WxH."),
     lr: float = typer.Option(1.5e-3, help="Peak learning rate (cosine schedule)."),
     random_init: bool = typer.Option(False, help="Start from random weights instead of ImageNet."),
+    init: Optional[str] = typer.Option(None, help="Start from this model (safetensors; 'default' = the shipped one); keypoints matched by name."),
     bf16: bool = typer.Option(False, help="bf16 autocast (faster only on CPUs with bf16 units)."),
     val_every: int = typer.Option(500, help="Validate every N steps."),
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
     """Pre-train the keypoint network on synthetic frames (resumable)."""
+    from ctrnetx.models.store import default_model_path
     from ctrnetx.train.keypoints import TrainKeypointsConfig, train_keypoints
 
     width, height = parse_size(size)
     cfg = TrainKeypointsConfig(
         data=[str(d) for d in data], out=str(out), robot=robot, keypoint_set=keypoint_set, steps=steps, batch_size=batch_size,
         input_width=width, input_height=height, lr=lr, pretrained=not random_init, bf16=bf16, val_every=val_every, seed=seed,
+        init=str(default_model_path(robot)) if init == "default" else init,
     )
     metrics = train_keypoints(cfg)
     typer.echo(json.dumps(metrics, indent=1))

@@ -1,7 +1,8 @@
 """Read synthetic frame datasets (see `synth_writer`) as training samples for the keypoint network.
 
 Each sample is resized to the network input size; keypoint pixels follow the resize exactly
-(pixel-centre convention) and any augmentation.
+(pixel-centre convention) and any augmentation. A keypoint set the dataset was not generated with
+is labelled on the fly from the stored joints, camera and segmentation (`data.relabel`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,10 @@ import torch
 
 from ctrnetx.data.augment import AugmentConfig, augment_sample
 from ctrnetx.data.io import read_image, read_mask
+from ctrnetx.data.relabel import derive_keypoint_labels
 from ctrnetx.errors import InputError
+from ctrnetx.robot.model import Robot
+from ctrnetx.robot.spec import load_robot
 
 
 def list_frames(folders: list[str]) -> list[str]:
@@ -49,6 +53,15 @@ class FrameDataset(torch.utils.data.Dataset):
         self.seed = seed
         self.epoch = 0
         self.occluded_weight = occluded_weight
+        self._robots: dict[str, Robot] = {}
+
+    def _robot_of(self, meta_path: str) -> Robot:
+        """The robot of the dataset that holds `meta_path` (OUT/frames/SSS/NNNNNN.json)."""
+        manifest = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(meta_path))), "dataset.json")
+        if manifest not in self._robots:
+            with open(manifest) as f:
+                self._robots[manifest] = load_robot(json.load(f)["robot"])
+        return self._robots[manifest]
 
     def __len__(self) -> int:
         return len(self.items)
@@ -61,7 +74,9 @@ class FrameDataset(torch.utils.data.Dataset):
         rgb = read_image(stem + ".jpg")
         seg = read_mask(stem + "_seg.png")
         mask = ((seg > 0) & (seg < 255)).astype(np.float32)
-        kp = meta["keypoints"][self.keypoint_set]
+        kp = meta["keypoints"].get(self.keypoint_set)
+        if kp is None:
+            kp = derive_keypoint_labels(self._robot_of(meta_path), meta, seg, self.keypoint_set)
         uv = np.asarray(kp["uv"], dtype=np.float64)
         in_frame = np.asarray(kp["in_frame"], dtype=bool)
         occluded = np.asarray(kp["occluded"], dtype=bool)

@@ -19,6 +19,9 @@ Robot spec YAML (all keys but `urdf` optional)::
           - {name: base_front, link: panda_link0, xyz: [0.05, 0.0, 0.02]}   # optional `part:`
       surface:                                      # or N well-spread points sampled on each link's mesh
         sample: {per_link: 4, links: [panda_link0, panda_link6], seed: 0}
+      more:                                         # the points of other sets first, then its own
+        include: [mine]
+        points: [...]
 
 Every robot also gets the set `links` (one keypoint at each link origin) and, when any link has
 meshes, `surface` (4 points per mesh-carrying link), unless the spec defines sets of those names.
@@ -90,10 +93,14 @@ def _mesh_points(robot_urdf, link: str, n: int, seed: int) -> np.ndarray:
     return sample_surface(np.concatenate(verts), np.concatenate(faces), n, seed=seed)
 
 
-def _build_set(name: str, entry: dict, urdf, parts, link_names) -> KeypointSet:
-    if not isinstance(entry, dict) or not ({"points", "sample"} & set(entry)):
-        raise InputError(f"keypoint set '{name}' needs either 'points' or 'sample'")
+def _build_set(name: str, entry: dict, urdf, parts, link_names, all_sets: dict) -> KeypointSet:
     names, links, offsets, labels = [], [], [], []
+    for other in entry.get("include") or ():
+        inc = _build_set(other, all_sets[other], urdf, parts, link_names, all_sets)
+        names.extend(inc.names)
+        links.extend(inc.links)
+        offsets.extend(inc.offsets.tolist())
+        labels.extend(inc.parts)
     if "points" in entry:
         for i, p in enumerate(entry["points"]):
             link = p.get("link")
@@ -143,9 +150,12 @@ def robot_from_urdf_model(urdf, spec: dict | None = None) -> Robot:
     if any(urdf.links[ln].visuals for ln in link_names):
         sets_spec.setdefault("surface", {"sample": {"per_link": 4}})
     for name, entry in sets_spec.items():
-        if not isinstance(entry, dict) or not ({"points", "sample"} & set(entry)):
-            raise InputError(f"keypoint set '{name}' needs either 'points' or 'sample'")
-    sets = {name: partial(_build_set, name, entry, urdf, parts, link_names) for name, entry in sets_spec.items()}
+        if not isinstance(entry, dict) or not ({"points", "sample", "include"} & set(entry)):
+            raise InputError(f"keypoint set '{name}' needs 'points', 'sample' or 'include'")
+        for other in entry.get("include") or ():
+            if other not in sets_spec or other == name or (sets_spec[other] or {}).get("include"):
+                raise InputError(f"keypoint set '{name}' includes '{other}', which is not another set without includes")
+    sets = {name: partial(_build_set, name, entry, urdf, parts, link_names, sets_spec) for name, entry in sets_spec.items()}
     return Robot(
         name=str(spec.get("name", urdf.name)),
         urdf=urdf,

@@ -29,7 +29,7 @@ from ctrnetx.data.frames import FrameDataset, list_frames
 from ctrnetx.data.io import write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.keypoint_net import KeypointNet, KeypointNetConfig
-from ctrnetx.models.store import save_model
+from ctrnetx.models.store import load_model, save_model
 from ctrnetx.robot.spec import load_robot
 
 
@@ -55,6 +55,7 @@ class TrainKeypointsConfig:
     val_every: int = 500
     checkpoint_every: int = 100
     pretrained: bool = True
+    init: str | None = None  # start from this model's weights (keypoints matched by name)
     bf16: bool = False  # bf16 autocast; measured slower than fp32 for depthwise convolutions on AVX2 CPUs
     loader_workers: int = 1
     seed: int = 0
@@ -160,6 +161,9 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
     model = KeypointNet(net_cfg, pretrained=cfg.pretrained).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, float("inf")
+    if cfg.init and not os.path.exists(ckpt_path):
+        copied = init_from_model(model, load_model(cfg.init))
+        tqdm.write(f"initialised from {cfg.init}: {copied} of {len(kps)} keypoint heatmaps copied by name, the rest new")
     if os.path.exists(ckpt_path):
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         model.load_state_dict(ck["model"])
@@ -214,6 +218,26 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
                 bar.write(f"step {step}: DARK median {score:.2f} px, PCK@5 {last_val['dark']['pck5']:.3f}, mask IoU {last_val['mask_iou']:.3f}, parts {last_val['part_accuracy']:.3f}")
     bar.close()
     return last_val
+
+
+def init_from_model(model: KeypointNet, source: KeypointNet) -> int:
+    """Copy every same-shaped weight of `source` into `model`; heatmap channels are matched by
+    keypoint name, so a model can grow its keypoint set. Returns the number of copied channels."""
+    src = source.state_dict()
+    own = model.state_dict()
+    for name, tensor in src.items():
+        if name in own and own[name].shape == tensor.shape and not name.startswith("heatmap_head."):
+            own[name] = tensor.clone()
+    src_names = list(source.cfg.keypoint_names)
+    copied = 0
+    for k, kp_name in enumerate(model.cfg.keypoint_names):
+        if kp_name in src_names:
+            j = src_names.index(kp_name)
+            own["heatmap_head.weight"][k] = src["heatmap_head.weight"][j]
+            own["heatmap_head.bias"][k] = src["heatmap_head.bias"][j]
+            copied += 1
+    model.load_state_dict(own)
+    return copied
 
 
 def _save_checkpoint(path: str, model, opt, step: int, best: float) -> None:

@@ -30,6 +30,26 @@ keypoint_sets:
       - {name: link7_0, link: panda_link7, xyz: [0.081, 0.040, 0.085]}
       - {name: link7_1, link: panda_link7, xyz: [-0.038, -0.038, 0.086]}
       - {name: link7_2, link: panda_link7, xyz: [-0.009, 0.046, 0.056]}
+  # `ctrnetx` plus 3 surface points on each of links 1-5 (same sampler), so that frames that show
+  # only the middle of the arm still have keypoints. Still none on the gripper.
+  dense:
+    include: [ctrnetx]
+    points:
+      - {name: link1_0, link: panda_link1, xyz: [0.005, 0.053, -0.192]}
+      - {name: link1_1, link: panda_link1, xyz: [0.001, -0.108, 0.046]}
+      - {name: link1_2, link: panda_link1, xyz: [-0.053, -0.035, -0.079]}
+      - {name: link2_0, link: panda_link2, xyz: [0.007, -0.194, -0.055]}
+      - {name: link2_1, link: panda_link2, xyz: [0.005, 0.043, 0.111]}
+      - {name: link2_2, link: panda_link2, xyz: [-0.051, -0.071, 0.020]}
+      - {name: link3_0, link: panda_link3, xyz: [-0.052, -0.017, -0.121]}
+      - {name: link3_1, link: panda_link3, xyz: [0.117, 0.091, 0.031]}
+      - {name: link3_2, link: panda_link3, xyz: [0.023, -0.008, -0.004]}
+      - {name: link4_0, link: panda_link4, xyz: [-0.128, 0.122, -0.031]}
+      - {name: link4_1, link: panda_link4, xyz: [0.031, -0.034, 0.091]}
+      - {name: link4_2, link: panda_link4, xyz: [-0.057, 0.004, -0.011]}
+      - {name: link5_0, link: panda_link5, xyz: [-0.013, -0.053, -0.259]}
+      - {name: link5_1, link: panda_link5, xyz: [0.005, 0.100, 0.051]}
+      - {name: link5_2, link: panda_link5, xyz: [0.026, 0.090, -0.139]}
   # DREAM's evaluation keypoints: link-frame origins.
   dream:
     points:

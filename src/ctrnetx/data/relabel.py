@@ -1,0 +1,43 @@
+"""Keypoint labels for a keypoint set that a synthetic dataset was not generated with.
+
+A stored frame keeps its joints, `K`, `T_cam_base` and per-link segmentation, which is enough to
+label any other keypoint set of the same robot: pixel = projection of the FK keypoint (exact, as at
+generation time); `in_frame` from the image bounds; `occluded` from the segmentation: a keypoint
+counts as unoccluded when its link covers a pixel within `window_px` of it. Depth is not stored, so
+a point on the far side of its own link counts as unoccluded (the generator's depth test would
+call it occluded); training gives occluded points a lower weight, nothing else changes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ctrnetx.geometry.intrinsics import project_points
+from ctrnetx.geometry.se3 import transform_points
+from ctrnetx.robot.model import Robot
+
+
+def derive_keypoint_labels(robot: Robot, meta: dict, seg_png: np.ndarray, set_name: str, window_px: int = 2) -> dict:
+    """Labels of `set_name` for one stored frame, in the layout of the stored ones.
+
+    `meta`: the frame's JSON (joints, extra_joints, K, width, height, T_cam_base); `seg_png`:
+    its `(H, W)` uint8 segmentation (0 background, 255 other objects, 1 + link index).
+    Returns `{"uv": (K, 2) px, "depth_m": (K,), "in_frame": (K,), "occluded": (K,)}` as lists.
+    """
+    q = torch.tensor([meta["joints"]], dtype=torch.float64)
+    xyz = robot.keypoints(q, set_name, meta.get("extra_joints") or None)  # (1, K, 3) base frame
+    T = torch.tensor(meta["T_cam_base"], dtype=torch.float64)
+    p_cam = transform_points(T, xyz[0])
+    K = torch.tensor(meta["K"], dtype=torch.float64)
+    uv = project_points(p_cam, K).numpy()
+    z = p_cam[:, 2].numpy()
+    w, h = int(meta["width"]), int(meta["height"])
+    in_frame = (z > 1e-3) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    kps = robot.keypoint_set(set_name)
+    occluded = np.zeros(len(kps), dtype=bool)
+    for i in np.nonzero(in_frame)[0]:
+        u, v = int(round(uv[i, 0])), int(round(uv[i, 1]))
+        patch = seg_png[max(0, v - window_px): v + window_px + 1, max(0, u - window_px): u + window_px + 1]
+        occluded[i] = not np.any(patch == 1 + robot.link_index(kps.links[i]))
+    return {"uv": uv.tolist(), "depth_m": z.tolist(), "in_frame": in_frame.tolist(), "occluded": occluded.tolist()}
