@@ -82,3 +82,37 @@ def test_plain_folder(synthetic_episode, panda, tmp_path):
         convert(str(src), "folder", str(tmp_path / "ep2"), panda)
     with pytest.raises(InputError, match="unknown format"):
         convert(str(src), "bogus", str(tmp_path / "ep3"), panda)
+
+
+def _make_ctrnetx_panda_dir(ep_dir, panda, dst):
+    import cv2
+
+    ep = load_episode(ep_dir, panda.joint_names)
+    with open(os.path.join(ep_dir, "ground_truth.json")) as f:
+        T = np.asarray(json.load(f)["T_cam_base"])
+    os.makedirs(dst)
+    steps = {}
+    for i in range(len(ep)):
+        name = f"panda_1_f{i}.png"
+        cv2.imwrite(os.path.join(dst, name), cv2.imread(ep.image_path(i)))
+        steps[f"{1721961385.05 + 0.033 * i:.4f}"] = {"img_file": name, "joint_angles": ep.joints[i].tolist()}
+    rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
+    order = list(steps.items())[::-1]  # the file's order is not the time order
+    info = {"calibration_info": {"extrinsic": [[*rvec, *T[:3, 3]]], "intrinsic": ep.intrinsics.K.tolist()}, "steps": dict(order)}
+    with open(os.path.join(dst, "info.json"), "w") as f:
+        json.dump(info, f)
+    return ep, T
+
+
+def test_ctrnetx_panda_episode(synthetic_episode, panda, tmp_path):
+    ep, T = _make_ctrnetx_panda_dir(synthetic_episode, panda, str(tmp_path / "panda_1"))
+    info = convert(str(tmp_path / "panda_1"), "ctrnetx-panda", str(tmp_path / "ep"), panda)
+    assert info["frames"] == len(ep) and info["ground_truth"]
+    back = load_episode(str(tmp_path / "ep"), panda.joint_names)
+    assert np.allclose(back.joints, ep.joints, atol=1e-7)  # time order restored
+    assert back.intrinsics == ep.intrinsics
+    with open(tmp_path / "ep" / "ground_truth.json") as f:
+        assert np.allclose(np.asarray(json.load(f)["T_cam_base"]), T, atol=1e-9)
+    os.remove(tmp_path / "panda_1" / "panda_1_f2.png")
+    with pytest.raises(InputError, match="missing"):
+        convert(str(tmp_path / "panda_1"), "ctrnetx-panda", str(tmp_path / "ep2"), panda)

@@ -154,7 +154,7 @@ def evaluate_cmd(
 @app.command("convert")
 def convert_cmd(
     src: Path = typer.Argument(..., help="Source folder."),
-    format: str = typer.Option(..., "--format", help="dream | droid | folder"),
+    format: str = typer.Option(..., "--format", help="dream | droid | ctrnetx-panda | folder"),
     out: Path = typer.Option(..., help="New episode folder."),
     robot: str = typer.Option("panda", help="Robot name, spec .yaml or .urdf."),
     intrinsics: Optional[Path] = typer.Option(None, help="droid: JSON with K, width, height of the camera."),
@@ -163,7 +163,7 @@ def convert_cmd(
     K: Optional[Path] = typer.Option(None, "--K", help="folder: text file with the 3x3 camera matrix."),
     units: str = typer.Option("auto", help="dream: keypoint location units (auto, m, cm)."),
 ) -> None:
-    """Convert a DREAM directory, a raw DROID episode or a plain folder into an episode."""
+    """Convert a DREAM directory, a raw DROID episode, a CtRNet-X Panda episode (info.json) or a plain folder into an episode."""
     from ctrnetx.data.loaders import convert
     from ctrnetx.robot import load_robot
 

@@ -8,6 +8,11 @@ Formats:
 - `droid`: a raw DROID episode: `trajectory.h5` (joint positions) and one camera's MP4, with the
   intrinsics from a sidecar JSON (`{"K": ..., "width": W, "height": H}`), since the SVO files
   need the ZED SDK. Frame i of the video is matched with step i of the trajectory.
+- `ctrnetx-panda`: one episode folder of the CtRNet-X Panda dataset: `info.json` with
+  `calibration_info.intrinsic` (3x3), `calibration_info.extrinsic` (`[[rx, ry, rz, tx, ty, tz]]`:
+  axis-angle and translation in metres of the base in the camera frame, CtRNet's `cTr`) and
+  `steps` (timestamp -> `img_file`, 7 `joint_angles`), images beside it. Frames keep the time order
+  of their timestamps; the extrinsic is written as ground truth.
 - `folder`: a plain folder of images, one joint file per image (`<stem>.txt` or `.npy`, or one
   `joints.csv`/`joints.txt` with a row per image in sorted image order) and a K text file.
 """
@@ -28,7 +33,7 @@ from ctrnetx.errors import InputError
 from ctrnetx.geometry.intrinsics import Intrinsics
 from ctrnetx.robot.model import Robot
 
-FORMATS = ("dream", "droid", "folder")
+FORMATS = ("dream", "droid", "ctrnetx-panda", "folder")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 
 
@@ -165,6 +170,41 @@ def convert_droid(src: str, out: str, robot: Robot, intrinsics_file: str | None,
     return {"frames": len(names), "source": os.path.abspath(src), "video": videos[0], "format": "droid"}
 
 
+def convert_ctrnetx_panda(src: str, out: str, robot: Robot) -> dict:
+    info = _load_json(os.path.join(src, "info.json"))
+    try:
+        calib = info["calibration_info"]
+        K = np.asarray(calib["intrinsic"], dtype=np.float64).reshape(3, 3)
+        extrinsic = np.asarray(calib["extrinsic"], dtype=np.float64).reshape(6)
+        steps = info["steps"]
+        items = sorted(steps.items(), key=lambda kv: float(kv[0]))
+        frames = [(str(v["img_file"]), np.asarray(v["joint_angles"], dtype=np.float64)) for _, v in items]
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{src}/info.json lacks calibration_info.intrinsic (3x3), calibration_info.extrinsic (6 numbers) or steps with img_file and joint_angles") from None
+    if not frames:
+        raise InputError(f"{src}/info.json has no steps")
+    bad = [name for name, q in frames if q.shape != (robot.num_joints,) or not np.all(np.isfinite(q))]
+    if bad:
+        raise InputError(f"{src}/info.json: step {bad[0]} needs {robot.num_joints} finite joint angles for robot '{robot.name}'")
+    missing = [name for name, _ in frames if not os.path.exists(os.path.join(src, name))]
+    if missing:
+        raise InputError(f"{len(missing)} image(s) named in info.json are missing from {src}, for example {missing[0]}")
+    from ctrnetx.data.io import read_image
+    from ctrnetx.geometry.se3 import axis_angle_to_matrix
+
+    first = read_image(os.path.join(src, frames[0][0]))
+    intr = Intrinsics.from_K(K, first.shape[1], first.shape[0])
+    os.makedirs(os.path.join(out, "images"), exist_ok=True)
+    for name, _ in frames:
+        shutil.copyfile(os.path.join(src, name), os.path.join(out, "images", name))
+    write_episode_files(out, intr, [n for n, _ in frames], np.stack([q for _, q in frames]), robot.joint_names, robot.name)
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix(torch.tensor(extrinsic[:3])).numpy()
+    T[:3, 3] = extrinsic[3:]
+    write_json(os.path.join(out, "ground_truth.json"), {"T_cam_base": T.tolist(), "source": "CtRNet-X Panda dataset info.json calibration_info.extrinsic"})
+    return {"frames": len(frames), "source": os.path.abspath(src), "format": "ctrnetx-panda", "ground_truth": True}
+
+
 def _read_matrix(path: str, shape) -> np.ndarray:
     try:
         a = np.load(path) if path.endswith(".npy") else np.loadtxt(path, delimiter=None if not path.endswith(".csv") else ",")
@@ -227,6 +267,8 @@ def convert(src: str, fmt: str, out: str, robot: Robot, **options) -> dict:
         return convert_dream(src, out, robot, units=options.get("units") or "auto")
     if fmt == "droid":
         return convert_droid(src, out, robot, options.get("intrinsics"), options.get("camera"), int(options.get("stride") or 1))
+    if fmt == "ctrnetx-panda":
+        return convert_ctrnetx_panda(src, out, robot)
     if fmt == "folder":
         return convert_folder(src, out, robot, options.get("K"))
     raise InputError(f"unknown format '{fmt}': use one of {', '.join(FORMATS)}")
