@@ -192,6 +192,31 @@ def demo_cmd(
     typer.echo(f"overlays: {os.path.join(str(out), 'calibration', 'overlays')}" + (f", video: {ov['video']}" if ov.get("video") else ""))
 
 
+@app.command("selftrain")
+def selftrain_cmd(
+    data: list[Path] = typer.Option(..., help="Unlabelled episode folder(s), or folders of episodes (repeat the option)."),
+    out: Path = typer.Option(..., help="Run folder: config, checkpoint, model, metrics (re-run to resume)."),
+    init: Optional[Path] = typer.Option(None, help="Starting keypoint model (default: the built-in one)."),
+    steps: int = typer.Option(300, help="Optimiser steps."),
+    frames_per_step: int = typer.Option(4, help="Frames of one episode per step."),
+    lr: float = typer.Option(5e-5, help="Learning rate (Adam)."),
+    seed: int = typer.Option(0, help="Random seed."),
+) -> None:
+    """Self-train the keypoint model on unlabelled episodes: keypoints -> differentiable PnP ->
+    rendered silhouette, compared with the predicted robot mask. Evaluate on other episodes."""
+    from ctrnetx.pipeline.evaluate import find_episodes
+    from ctrnetx.train.selftrain import SelfTrainConfig, selftrain
+
+    episodes = [ep for d in data for ep in find_episodes(str(d))]
+    cfg = SelfTrainConfig(episodes=episodes, out=str(out), init=str(init) if init else None, steps=steps, frames_per_step=frames_per_step, lr=lr, seed=seed)
+    r = selftrain(cfg)
+    last = r["last"]
+    typer.echo(f"self-trained {r['steps']} steps on {r['episodes_used']} episodes ({r['episodes_skipped']} skipped: no first estimate)")
+    if "soft_iou" in last:
+        typer.echo(f"last step: silhouette soft IoU {last['soft_iou']:.3f}, reprojection {last['reprojection_px']:.2f} px")
+    typer.echo(f"model: {r['model']}  (evaluate it on episodes it was not trained on)")
+
+
 train_app = typer.Typer(no_args_is_help=True, help="Train models: keypoints (synthetic pre-training), visibility (few-shot).")
 app.add_typer(train_app, name="train")
 

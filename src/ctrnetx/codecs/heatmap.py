@@ -70,6 +70,16 @@ class HeatmapCodec:
             raise ValueError(f"unknown decoder '{method}': use one of {', '.join(DECODERS)}")
         return self.heatmap_to_image(xy), conf
 
+    def decode_differentiable(self, heatmaps: torch.Tensor, radius: int = 2, beta: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Like `decode(..., "dark")` in value, with gradients from a soft-argmax in a
+        `(2 radius + 1)^2` window around each maximum (for self-training). Input pixels `(B, K, 2)`
+        and the peak values `(B, K)` (differentiable)."""
+        dark_xy, _ = dark_decode(heatmaps.detach().float(), self.sigma_cells)
+        local = local_soft_argmax(heatmaps, radius, beta)
+        xy = dark_xy + (local - local.detach())
+        conf = heatmaps.flatten(2).max(-1).values
+        return self.heatmap_to_image(xy), conf
+
 
 def argmax_decode(hm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Integer cell of the maximum, `(B, K, 2)` in heatmap cells, and the peak value."""
@@ -87,6 +97,22 @@ def soft_argmax_decode(hm: torch.Tensor, beta: float = 25.0) -> tuple[torch.Tens
     x = (p.sum(-2) * xs).sum(-1)
     y = (p.sum(-1) * ys).sum(-1)
     return torch.stack([x, y], -1), hm.reshape(B, K, -1).max(-1).values
+
+
+def local_soft_argmax(hm: torch.Tensor, radius: int = 2, beta: float = 10.0) -> torch.Tensor:
+    """Expectation of the cell coordinates `(B, K, 2)` under `softmax(beta * hm)` restricted to a
+    window around the argmax (differentiable w.r.t. `hm`; the window itself is not)."""
+    B, K, h, w = hm.shape
+    xy, _ = argmax_decode(hm.detach())
+    offs = torch.arange(-radius, radius + 1, device=hm.device)
+    xs = (xy[..., 0].long()[..., None] + offs).clamp(0, w - 1)  # (B, K, S)
+    ys = (xy[..., 1].long()[..., None] + offs).clamp(0, h - 1)
+    flat = hm.reshape(B, K, h * w)
+    idx = (ys[..., :, None] * w + xs[..., None, :]).reshape(B, K, -1)  # (B, K, S*S)
+    p = torch.softmax(beta * flat.gather(-1, idx), -1)
+    gx = xs[..., None, :].expand(B, K, len(offs), len(offs)).reshape(B, K, -1).to(hm.dtype)
+    gy = ys[..., :, None].expand(B, K, len(offs), len(offs)).reshape(B, K, -1).to(hm.dtype)
+    return torch.stack([(p * gx).sum(-1), (p * gy).sum(-1)], -1)
 
 
 def gaussian_blur(hm: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -1,0 +1,56 @@
+"""Self-training: gradients reach the keypoint heatmaps through PnP and the silhouette, the loop
+writes a model and resumes, and a run refuses other settings in its folder."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+from ctrnetx.errors import InputError
+from ctrnetx.models.store import load_model, model_metadata
+from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings
+from ctrnetx.train.selftrain import SelfTrainConfig, _prepare_states, selftrain, selftrain_step
+
+
+@pytest.fixture(scope="module")
+def full_episode(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("st"))
+    cfg = config_from_options("episode", 320, 240, 6)
+    generate(SynthJob(out, 1, seed=2001, workers=1), cfg, progress=False)
+    return os.path.join(out, "episodes", "episode_00000")
+
+
+def test_step_gradient_reaches_the_heatmap_head(full_episode, panda):
+    from ctrnetx.data.episode import load_episode
+
+    model = load_model(None)
+    ep = load_episode(full_episode, panda.joint_names)
+    (state,) = _prepare_states(model, [ep], panda, progress=False)
+    assert state is not None
+    cfg = SelfTrainConfig(episodes=[full_episode], out="unused")
+    loss, record, T_new = selftrain_step(model, panda, RobotMeshes(panda, SilhouetteSettings()), state, np.arange(4), cfg)
+    assert not record.get("skipped") and 0.0 <= record["soft_iou"] <= 1.0
+    loss.backward()
+    g = model.heatmap_head.weight.grad
+    assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+    assert T_new.shape == (4, 4) and torch.isfinite(T_new).all()
+
+
+def test_loop_writes_model_and_resumes(full_episode, tmp_path):
+    out = str(tmp_path / "run")
+    r = selftrain(SelfTrainConfig(episodes=[full_episode], out=out, steps=2, frames_per_step=6, checkpoint_every=1), progress=False)
+    assert r["steps"] == 2 and r["episodes_used"] == 1
+    meta = model_metadata(os.path.join(out, "model.safetensors"))
+    assert meta["selftrain_episodes"] == [os.path.abspath(full_episode)] and meta["step"] == 2
+    before = load_model(None).state_dict()["heatmap_head.weight"]
+    after = load_model(os.path.join(out, "model.safetensors")).state_dict()["heatmap_head.weight"]
+    assert not torch.equal(before, after)
+    selftrain(SelfTrainConfig(episodes=[full_episode], out=out, steps=3, frames_per_step=6, checkpoint_every=1), progress=False)
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        steps = [json.loads(line)["step"] for line in f]
+    assert steps == [1, 2, 3]
+    with pytest.raises(InputError, match="other settings"):
+        selftrain(SelfTrainConfig(episodes=[full_episode], out=out, steps=3, frames_per_step=6, lr=1.0), progress=False)
