@@ -155,3 +155,21 @@ def test_frame_dataset_labels_a_set_the_data_was_not_made_with(partial_set, pand
     stored = np.asarray(meta["keypoints"]["ctrnetx"]["uv"])
     inside = np.asarray(meta["keypoints"]["ctrnetx"]["in_frame"])
     assert np.allclose(item["uv"][:12].numpy()[inside], stored[inside], atol=1e-3)  # dense starts with ctrnetx
+
+
+def test_settings_overrides_change_one_field_and_refuse_typos():
+    from ctrnetx.errors import InputError
+    from ctrnetx.overrides import apply_overrides
+
+    base = config_from_options("episode", 160, 120, 4)
+    cfg = apply_overrides(base, {"randomization": {"lighting": {"p_shadow": 1, "ambient": [0.1, 0.2]}}})
+    assert cfg.randomization.lighting.p_shadow == 1.0 and cfg.randomization.lighting.ambient == (0.1, 0.2)
+    assert cfg.randomization.image == base.randomization.image and base.randomization.lighting.p_shadow != 1.0
+    with pytest.raises(InputError, match="unknown setting randomization.lighting.p_shadows"):
+        apply_overrides(base, {"randomization": {"lighting": {"p_shadows": 1}}})
+    with pytest.raises(InputError, match="must be a number"):
+        apply_overrides(base, {"randomization": {"lighting": {"p_shadow": "often"}}})
+    with pytest.raises(InputError, match="list of 2"):
+        apply_overrides(base, {"randomization": {"lighting": {"ambient": [0.1]}}})
+    with pytest.raises(InputError, match="own command-line option"):
+        apply_overrides(base, {"width": 64}, locked=("width",))

@@ -62,14 +62,18 @@ def synth(
     seed: int = typer.Option(0, help="Random seed; the same seed gives the same data."),
     robot: str = typer.Option("panda", help="Robot name, spec .yaml or .urdf."),
     backgrounds: Optional[Path] = typer.Option(None, help="Folder of your own photos to use as backgrounds."),
+    settings: Optional[Path] = typer.Option(None, help="YAML/JSON file overriding engine settings, e.g. {randomization: {lighting: {p_shadow: 0.0}}}."),
     preview: bool = typer.Option(False, help="Also write OUT/preview.png with keypoints and masks drawn."),
 ) -> None:
     """Generate domain-randomised synthetic training data or episodes with ground truth."""
     from ctrnetx.data.preview import write_preview
     from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.overrides import apply_overrides, read_settings_file
 
     width, height = parse_size(size)
     cfg = config_from_options(regime, width, height, frames, str(backgrounds) if backgrounds else None)
+    if settings:
+        cfg = apply_overrides(cfg, read_settings_file(str(settings)), locked=("regime", "width", "height", "frames"))
     generate(SynthJob(str(out), num, seed, robot, workers), cfg)
     typer.echo(f"dataset ready: {out}")
     if preview:
