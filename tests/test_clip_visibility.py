@@ -110,3 +110,55 @@ def test_few_shot_training_and_calibrate_integration(tiny_clip, tmp_path, panda)
     expect = clf.predict([read_image(ep.image_path(i)) for i in range(len(ep))])
     got = np.array([[f["visibility"][p]["probability"] for p in parts] for f in cal.frames])
     assert np.allclose(got, expect, atol=1e-3)
+
+
+def test_coop_learns_only_the_context_and_starts_as_the_prompts(tiny_clip, tmp_path):
+    lora = load_classifier(tiny_clip, part_names=["base"])
+    coop = load_classifier(tiny_clip, part_names=["base"], method="coop")
+    (ctx,) = coop.trainable_parameters()
+    assert ctx.requires_grad and ctx.shape[1] == 32
+    assert not any(p.requires_grad for p in coop.clip.parameters())
+    img = [np.random.default_rng(1).integers(0, 255, (40, 60, 3), dtype=np.uint8)]
+    before = coop.predict(img)
+    # initialised from the words it replaces: zero-shot output equals plain CLIP (LoRA starts at zero)
+    assert np.allclose(before, lora.predict(img), atol=1e-5)
+    with torch.no_grad():
+        ctx.add_(torch.randn_like(ctx))
+    changed = coop.predict(img)
+    assert not np.allclose(changed, before, atol=1e-4)
+    coop.save_adapters(str(tmp_path / "coop"))
+    again = load_classifier(tiny_clip, str(tmp_path / "coop"))
+    assert again.cfg.method == "coop" and np.allclose(again.predict(img), changed, atol=1e-5)
+
+
+def test_full_fine_tuning_trains_everything_and_saves_the_model(tiny_clip, tmp_path):
+    full = load_classifier(tiny_clip, part_names=["base"], method="full")
+    n_all = sum(p.numel() for p in full.clip.parameters())
+    assert sum(p.numel() for p in full.trainable_parameters()) == n_all
+    with torch.no_grad():
+        full.clip.visual_projection.weight.add_(0.3)
+    img = [np.full((30, 40, 3), 90, np.uint8)]
+    want = full.predict(img)
+    full.save_adapters(str(tmp_path / "full"))
+    again = load_classifier(None, str(tmp_path / "full"))  # needs no base checkpoint
+    assert again.cfg.method == "full" and np.allclose(again.predict(img), want, atol=1e-5)
+    with pytest.raises(InputError, match="unknown CLIP adaptation method"):
+        load_classifier(tiny_clip, part_names=["base"], method="prefix")
+
+
+def test_harness_has_a_row_per_clip_method(tiny_clip, tmp_path, panda):
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.train.visibility import frames_from_datasets
+    from ctrnetx.train.visibility_bench import run_harness, summarize
+
+    data = str(tmp_path / "frames")
+    generate(SynthJob(data, 10, seed=5, workers=1), config_from_options("partial", 96, 64, 3), progress=False)
+    parts = list(panda.part_names)
+    frames = frames_from_datasets([data], parts)
+    rows = run_harness(frames, frames, parts, [2], 1, clip_path=tiny_clip, work_dir=str(tmp_path / "work"))
+    methods = [r["method"] for r in rows]
+    assert methods == ["builtin", "cnn", "clip_coop", "clip_full", "clip_lora"]
+    for r in rows:
+        assert set(r["accuracy"]) == set(parts) and all(0.0 <= a <= 1.0 for a in r["accuracy"].values())
+    table = summarize(rows, parts)
+    assert "clip_coop" in table and "clip_full" in table

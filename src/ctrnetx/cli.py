@@ -259,15 +259,16 @@ def train_keypoints_cmd(
 @train_app.command("visibility")
 def train_visibility_cmd(
     clip: Path = typer.Option(..., help="Local CLIP checkpoint folder (save_pretrained layout, with tokenizer)."),
-    out: Path = typer.Option(..., help="Folder for the LoRA adapters and thresholds."),
+    out: Path = typer.Option(..., help="Folder for the trained adapters (or model) and thresholds."),
     data: Optional[list[Path]] = typer.Option(None, help="Synthetic dataset folder(s) with part labels."),
     labels: Optional[Path] = typer.Option(None, help="CSV image,part,visible for your own frames."),
     shots: int = typer.Option(16, help="Frames per part and class."),
     epochs: int = typer.Option(20, help="Passes over the shots."),
     robot: str = typer.Option("panda", help="Robot whose parts are classified."),
+    method: str = typer.Option("lora", help="lora (CtRNet-X) | coop (prompt learning) | full (fine-tune all of CLIP)."),
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
-    """Few-shot train the CLIP + LoRA part-visibility classifier (use with --visibility clip:OUT)."""
+    """Few-shot train the CLIP part-visibility classifier (use with --visibility clip:OUT)."""
     from ctrnetx.robot import load_robot
     from ctrnetx.train.visibility import (
         frames_from_csv,
@@ -282,7 +283,7 @@ def train_visibility_cmd(
         frames = frames_from_datasets([str(d) for d in data], parts)
     else:
         raise InputError("give --data (synthetic datasets) or --labels (a CSV of your frames)")
-    info = train_clip_visibility(str(clip), frames, parts, str(out), shots, epochs, seed=seed)
+    info = train_clip_visibility(str(clip), frames, parts, str(out), shots, epochs, seed=seed, method=method)
     typer.echo(json.dumps(info, indent=1))
     typer.echo(f"adapters: {out}  (calibrate with --visibility clip:{out})")
 
@@ -298,10 +299,10 @@ def bench_visibility_cmd(
     shots: list[int] = typer.Option([0, 4, 8, 16, 32], help="Shot counts (repeat the option)."),
     seeds: int = typer.Option(3, help="Random draws of the shots."),
     model: Optional[Path] = typer.Option(None, help="Keypoint model for the builtin method."),
-    clip: Optional[Path] = typer.Option(None, help="Local CLIP checkpoint; adds the CLIP + LoRA rows."),
+    clip: Optional[Path] = typer.Option(None, help="Local CLIP checkpoint; adds the CLIP rows (CoOp, full fine-tuning, LoRA)."),
     robot: str = typer.Option("panda", help="Robot whose parts are classified."),
 ) -> None:
-    """Few-shot part-visibility accuracy per part: builtin head, CNN probe, CLIP + LoRA."""
+    """Few-shot part-visibility accuracy per part: builtin head, CNN probe, CLIP CoOp / full / LoRA."""
     from ctrnetx.robot import load_robot
     from ctrnetx.train.visibility import frames_from_datasets
     from ctrnetx.train.visibility_bench import run_harness, summarize
@@ -310,7 +311,7 @@ def bench_visibility_cmd(
     rows = run_harness(frames_from_datasets([str(d) for d in data], parts), frames_from_datasets([str(d) for d in test], parts), parts, list(shots), seeds, str(model) if model else None, str(clip) if clip else None)
     typer.echo(summarize(rows, parts))
     if not clip:
-        typer.echo("(CLIP + LoRA rows need --clip PATH: no pretrained CLIP weights ship with ctrnetx)")
+        typer.echo("(the CLIP rows need --clip PATH: no pretrained CLIP weights ship with ctrnetx)")
 
 
 @bench_app.command("pose")

@@ -82,9 +82,14 @@ def few_shot_split(frames: LabelledFrames, shots: int, seed: int, val_frames: in
     return np.array(sorted(train), dtype=int), rest[:val_frames]
 
 
-def train_clip_visibility(clip_path: str, frames: LabelledFrames, part_names: list[str], out: str, shots: int = 16, epochs: int = 20, lr: float = 1e-3, seed: int = 0, progress: bool = True) -> dict:
+DEFAULT_LR = {"lora": 1e-3, "coop": 2e-3, "full": 1e-5}
+
+
+def train_clip_visibility(clip_path: str, frames: LabelledFrames, part_names: list[str], out: str, shots: int = 16, epochs: int = 20, lr: float | None = None, seed: int = 0, progress: bool = True, method: str = "lora") -> dict:
+    """Few-shot training of a CLIP part classifier adapted by `method` (lora | coop | full)."""
     torch.manual_seed(seed)
-    clf = load_classifier(clip_path, part_names=part_names)
+    clf = load_classifier(clip_path, part_names=part_names, method=method)
+    lr = lr if lr is not None else DEFAULT_LR[method]
     clf.cfg.clip_path = os.path.abspath(clip_path)
     tr, va = few_shot_split(frames, shots, seed)
     if len(tr) == 0:
@@ -113,4 +118,4 @@ def train_clip_visibility(clip_path: str, frames: LabelledFrames, part_names: li
     clf.cfg.thresholds = choose_thresholds(prob, frames.labels[va]) if len(va) else [0.5] * len(part_names)
     clf.save_adapters(out)
     acc = {p: float(((prob[:, j] >= clf.cfg.thresholds[j]) == frames.labels[va, j].astype(bool)).mean()) if len(va) else float("nan") for j, p in enumerate(part_names)}
-    return {"train_frames": int(len(tr)), "val_frames": int(len(va)), "train_seconds": round(train_s, 1), "val_accuracy": acc, "thresholds": clf.cfg.thresholds}
+    return {"method": method, "trainable_parameters": int(sum(p.numel() for p in clf.trainable_parameters())), "train_frames": int(len(tr)), "val_frames": int(len(va)), "train_seconds": round(train_s, 1), "val_accuracy": acc, "thresholds": clf.cfg.thresholds}

@@ -1,8 +1,9 @@
 """Few-shot part-visibility harness (paper Table I): the same frames and shots for every method.
 
 Methods: `builtin` (the keypoint network's part head; needs no shots), `cnn` (a linear probe on
-frozen ImageNet EfficientNet-Lite0 features), `clip_lora` (CLIP + LoRA with binary prompt pairs;
-only with a CLIP checkpoint). Top-1 accuracy per part on held-out frames, and training time.
+frozen ImageNet EfficientNet-Lite0 features) and, only with a CLIP checkpoint, CLIP with binary
+prompt pairs adapted three ways: `clip_coop` (prompt learning), `clip_full` (full fine-tuning),
+`clip_lora` (LoRA, CtRNet-X). Top-1 accuracy per part on held-out frames, and training time.
 """
 
 from __future__ import annotations
@@ -52,7 +53,9 @@ def linear_probe(x_train: torch.Tensor, y_train: np.ndarray, steps: int = 300, s
     return lin
 
 
-def run_harness(train: LabelledFrames, test: LabelledFrames, part_names: list[str], shots_list: list[int], seeds: int, model_path: str | None = None, clip_path: str | None = None, work_dir: str | None = None) -> list[dict]:
+def run_harness(train: LabelledFrames, test: LabelledFrames, part_names: list[str], shots_list: list[int], seeds: int, model_path: str | None = None, clip_path: str | None = None, work_dir: str | None = None, methods: tuple[str, ...] = ("coop", "full", "lora")) -> list[dict]:
+    """Table I of the paper on our frames: built-in part head, CNN linear probe on the ImageNet
+    backbone and, with a local CLIP checkpoint, CLIP adapted by each of `methods`."""
     rows = []
     net = load_model(model_path)
     t0 = time.perf_counter()
@@ -83,13 +86,14 @@ def run_harness(train: LabelledFrames, test: LabelledFrames, part_names: list[st
                 import os
                 import tempfile
 
-                out = os.path.join(work_dir or tempfile.mkdtemp(), f"clip_{shots}_{seed}")
-                info = train_clip_visibility(clip_path, train, part_names, out, shots=shots, seed=seed, progress=False)
                 from ctrnetx.models.clip_visibility import load_classifier
 
-                clf = load_classifier(clip_path, out)
-                p = clf.predict([read_image(x) for x in test.paths])
-                rows.append(_row("clip_lora", shots, seed, clf.visible(p), test, part_names, info["train_seconds"]))
+                for method in methods:
+                    out = os.path.join(work_dir or tempfile.mkdtemp(), f"clip_{method}_{shots}_{seed}")
+                    info = train_clip_visibility(clip_path, train, part_names, out, shots=shots, seed=seed, progress=False, method=method)
+                    clf = load_classifier(clip_path, out)
+                    p = clf.predict([read_image(x) for x in test.paths])
+                    rows.append(_row(f"clip_{method}", shots, seed, clf.visible(p), test, part_names, info["train_seconds"], f"{info['trainable_parameters']} trained parameters"))
     return rows
 
 
