@@ -69,3 +69,29 @@ def test_init_from_model_copies_heatmaps_by_keypoint_name():
     assert torch.equal(w_new[0], w_src[2]) and torch.equal(w_new[2], w_src[0])
     assert not torch.equal(w_new[1], w_src[1])
     assert torch.equal(grown.mask_head.weight, source.mask_head.weight)
+
+
+def test_folded_batchnorm_gives_the_same_outputs_and_follows_weight_changes():
+    from ctrnetx.models.inference import fuse_for_inference, inference_model
+
+    torch.manual_seed(0)
+    net = KeypointNet(_tiny_cfg(), pretrained=False)
+    for m in net.modules():  # non-trivial statistics, so a wrong fold would show
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    net.eval()
+    x = torch.rand(2, 3, 70, 98)  # odd sizes: asymmetric "same" padding in the strided convolutions
+    fused = fuse_for_inference(net)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    with torch.no_grad():
+        a, b = net(x), fused(x)
+    for f in ("heatmaps", "mask_logits", "part_logits"):
+        assert torch.allclose(getattr(a, f), getattr(b, f), atol=1e-4, rtol=1e-4)
+    first = inference_model(net)
+    assert inference_model(net) is first
+    with torch.no_grad():
+        net.heatmap_head.weight.add_(1.0)
+    assert inference_model(net) is not first

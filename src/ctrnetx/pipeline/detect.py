@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
+from ctrnetx.models.inference import inference_model
 from ctrnetx.models.keypoint_net import KeypointNet
 
 
@@ -45,7 +46,7 @@ def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark") 
     """Detect keypoints on RGB images of one size `(H, W, 3)` uint8."""
     h, w = images[0].shape[:2]
     size = network_input_size(model, w, h)
-    out = model(prepare(images, size))
+    out = inference_model(model)(prepare(images, size))
     codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     uv, conf = codec.decode(out.heatmaps, decoder)
     sx, sy = size[0] / w, size[1] / h
