@@ -14,6 +14,7 @@ import torch
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.frames import FrameDataset, list_frames
+from ctrnetx.models.inference import inference_model
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.detect import network_input_size
 from ctrnetx.train.keypoints import _collate, validate
@@ -41,16 +42,17 @@ def main() -> None:
     w, h = network_input_size(model, 320, 240)
     print(f"\ninference on 320x240 frames (network input {w}x{h}), {torch.get_num_threads()} threads:")
     with torch.no_grad():
-        for bs in (1, 8):
-            x = torch.rand(bs, 3, h, w).contiguous(memory_format=torch.channels_last)
-            for _ in range(3):
-                model(x)
-            n, t0 = 0, time.perf_counter()
-            while time.perf_counter() - t0 < 5.0:
-                model(x)
-                n += bs
-            dt = time.perf_counter() - t0
-            print(f"  batch {bs}: {n / dt:6.1f} frames/s ({1000 * dt / n:5.1f} ms/frame)")
+        for label, net in (("as trained", model), ("BatchNorm folded (what the pipeline runs)", inference_model(model))):
+            for bs in (1, 8):
+                x = torch.rand(bs, 3, h, w).contiguous(memory_format=torch.channels_last)
+                for _ in range(3):
+                    net(x)
+                n, t0 = 0, time.perf_counter()
+                while time.perf_counter() - t0 < 5.0:
+                    net(x)
+                    n += bs
+                dt = time.perf_counter() - t0
+                print(f"  {label}, batch {bs}: {n / dt:6.1f} frames/s ({1000 * dt / n:5.1f} ms/frame)")
 
 
 if __name__ == "__main__":
