@@ -54,3 +54,16 @@ def test_loop_writes_model_and_resumes(full_episode, tmp_path):
     assert steps == [1, 2, 3]
     with pytest.raises(InputError, match="other settings"):
         selftrain(SelfTrainConfig(episodes=[full_episode], out=out, steps=3, frames_per_step=6, lr=1.0), progress=False)
+
+
+def test_step_with_the_robot_outside_the_view_is_skipped(full_episode, panda):
+    from ctrnetx.data.episode import load_episode
+
+    model = load_model(None)
+    ep = load_episode(full_episode, panda.joint_names)
+    (state,) = _prepare_states(model, [ep], panda, progress=False)
+    state.T = state.T.clone()
+    state.T[2, 3] = -5.0  # the robot behind the camera: no silhouette, no gradient
+    loss, record, T_new = selftrain_step(model, panda, RobotMeshes(panda, SilhouetteSettings()), state, np.arange(6), SelfTrainConfig(episodes=[full_episode], out="unused"))
+    assert record.get("skipped")
+    assert torch.equal(T_new, state.T)

@@ -112,6 +112,8 @@ def selftrain_step(model: KeypointNet, robot, meshes: RobotMeshes, state: _Episo
     w = (conf.detach().double().clamp_min(0) * use).reshape(1, -1)
     K = torch.tensor(intr.K, dtype=torch.float64)[None]
     T = gauss_newton_pnp(kp3d.reshape(1, -1, 3), uv.reshape(1, -1, 2), w, K, state.T[None], iterations=cfg.gn_iterations)
+    if not torch.isfinite(T).all() or T[0, 2, 3] <= 0:  # degenerate solve: never step on it
+        return torch.zeros((), requires_grad=True), {"keypoints": n_used, "skipped": True, "reason": "PnP did not converge"}, state.T
     with torch.no_grad():
         r, _ = reprojection_residuals(T, kp3d.reshape(1, -1, 3), uv.reshape(1, -1, 2), K)
         err_px = float(((r.norm(dim=-1) * w).sum() / w.sum().clamp_min(1e-9)).item())
@@ -122,6 +124,8 @@ def selftrain_step(model: KeypointNet, robot, meshes: RobotMeshes, state: _Episo
     K_mask = torch.tensor(intr.resized(w_px, h).K, dtype=torch.float32)
     sil = render_silhouette(robot, meshes, q.float(), T[0].float(), K_mask, h, w_px)
     mask_loss = ((sil - target) ** 2).mean()
+    if not mask_loss.requires_grad:  # no triangle lands in the image at this pose: nothing to learn
+        return torch.zeros((), requires_grad=True), {"keypoints": n_used, "skipped": True, "reason": "robot outside the view at the estimate"}, state.T
     inter = (sil * target).sum()
     iou = float((inter / (sil + target - sil * target).sum().clamp_min(1e-9)).item())
     record = {"keypoints": n_used, "reprojection_px": round(err_px, 3), "weight": round(weight, 4), "mask_loss": float(mask_loss.item()), "soft_iou": round(iou, 4)}
