@@ -1,6 +1,7 @@
 """Self-training: gradients reach the keypoint heatmaps through PnP and the silhouette, the loop
 writes a model and resumes, and a run refuses other settings in its folder."""
 
+import dataclasses
 import json
 import os
 
@@ -18,7 +19,7 @@ from ctrnetx.train.selftrain import SelfTrainConfig, _prepare_states, selftrain,
 @pytest.fixture(scope="module")
 def full_episode(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("st"))
-    cfg = config_from_options("episode", 320, 240, 6)
+    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 6), p_episode_partial=0.0)  # whole robot in view
     generate(SynthJob(out, 1, seed=2001, workers=1), cfg, progress=False)
     return os.path.join(out, "episodes", "episode_00000")
 
@@ -30,6 +31,8 @@ def test_step_gradient_reaches_the_heatmap_head(full_episode, panda):
     ep = load_episode(full_episode, panda.joint_names)
     (state,) = _prepare_states(model, [ep], panda, progress=False)
     assert state is not None
+    with open(os.path.join(full_episode, "ground_truth.json")) as f:  # start near the truth: independent of the model's accuracy
+        state.T = torch.tensor(json.load(f)["T_cam_base"], dtype=torch.float64)
     cfg = SelfTrainConfig(episodes=[full_episode], out="unused")
     loss, record, T_new = selftrain_step(model, panda, RobotMeshes(panda, SilhouetteSettings()), state, np.arange(4), cfg)
     assert not record.get("skipped") and 0.0 <= record["soft_iou"] <= 1.0
@@ -48,10 +51,12 @@ def test_loop_writes_model_and_resumes(full_episode, tmp_path):
     before = load_model(None).state_dict()["heatmap_head.weight"]
     after = load_model(os.path.join(out, "model.safetensors")).state_dict()["heatmap_head.weight"]
     assert not torch.equal(before, after)
+    with open(os.path.join(out, "metrics.jsonl"), "a") as f:  # a step logged after the last checkpoint, then a crash
+        f.write(json.dumps({"step": 3, "lost": True}) + "\n")
     selftrain(SelfTrainConfig(episodes=[full_episode], out=out, steps=3, frames_per_step=6, checkpoint_every=1), progress=False)
     with open(os.path.join(out, "metrics.jsonl")) as f:
-        steps = [json.loads(line)["step"] for line in f]
-    assert steps == [1, 2, 3]
+        lines = [json.loads(line) for line in f]
+    assert [r["step"] for r in lines] == [1, 2, 3] and not any(r.get("lost") for r in lines)
     with pytest.raises(InputError, match="other settings"):
         selftrain(SelfTrainConfig(episodes=[full_episode], out=out, steps=3, frames_per_step=6, lr=1.0), progress=False)
 

@@ -112,7 +112,7 @@ def selftrain_step(model: KeypointNet, robot, meshes: RobotMeshes, state: _Episo
     w = (conf.detach().double().clamp_min(0) * use).reshape(1, -1)
     K = torch.tensor(intr.K, dtype=torch.float64)[None]
     T = gauss_newton_pnp(kp3d.reshape(1, -1, 3), uv.reshape(1, -1, 2), w, K, state.T[None], iterations=cfg.gn_iterations)
-    if not torch.isfinite(T).all() or T[0, 2, 3] <= 0:  # degenerate solve: never step on it
+    if not torch.isfinite(T).all():  # degenerate solve: never step on it
         return torch.zeros((), requires_grad=True), {"keypoints": n_used, "skipped": True, "reason": "PnP did not converge"}, state.T
     with torch.no_grad():
         r, _ = reprojection_residuals(T, kp3d.reshape(1, -1, 3), uv.reshape(1, -1, 2), K)
@@ -130,6 +130,17 @@ def selftrain_step(model: KeypointNet, robot, meshes: RobotMeshes, state: _Episo
     iou = float((inter / (sil + target - sil * target).sum().clamp_min(1e-9)).item())
     record = {"keypoints": n_used, "reprojection_px": round(err_px, 3), "weight": round(weight, 4), "mask_loss": float(mask_loss.item()), "soft_iou": round(iou, 4)}
     return weight * mask_loss, record, T[0].detach()
+
+
+def _truncate_metrics(path: str, step: int) -> None:
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        keep = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
 
 
 def _freeze_batchnorm(model: KeypointNet) -> None:
@@ -180,6 +191,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
             if states[int(i)] is not None:
                 states[int(i)].T = T
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
+    _truncate_metrics(metrics_path, step)  # steps after the checkpoint are redone
     bar = tqdm(total=cfg.steps, initial=step, desc="self-train", unit="step", disable=None if progress else True)
     t0 = time.time()
     meta = {"selftrain_episodes": [os.path.abspath(p) for p in cfg.episodes], "init": cfg.init or "built-in"}
