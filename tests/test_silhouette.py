@@ -80,3 +80,26 @@ def test_recovers_a_perturbed_pose(panda, meshes):
     err = (T[:3, 3] - T_true[:3, 3]).norm().item()
     assert err < 0.5 * err0
     assert rotation_angle_deg(T[:3, :3], T_true[:3, :3]).item() < rotation_angle_deg(T0[:3, :3], T_true[:3, :3]).item()
+
+
+def test_tool_zone_covers_the_flange_and_the_loss_ignores_extra_mask_there(panda):
+    import torch
+
+    from ctrnetx.geometry.se3 import inverse, look_at
+    from ctrnetx.render.silhouette import arm_links, silhouette_loss, tool_zone
+
+    assert not set(arm_links(panda)) & set(panda.tool_links) and "panda_link7" in arm_links(panda)
+    q = torch.tensor([panda.default_home()], dtype=torch.float64)
+    T = inverse(look_at(torch.tensor([1.6, 0.0, 0.6], dtype=torch.float64), torch.tensor([0.0, 0.0, 0.4], dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)))
+    K = torch.tensor([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]], dtype=torch.float64)
+    zone = tool_zone(panda, q, T, K, 120, 160)
+    flange = (T @ panda.forward_kinematics(q)[0, panda.link_index(panda.flange_link)])[:3, 3]
+    u, v = int(round(float(100 * flange[0] / flange[2] + 80))), int(round(float(100 * flange[1] / flange[2] + 60)))
+    assert zone[0, v, u] and 0 < zone.sum() < 0.5 * zone.numel()
+    sil = torch.zeros(1, 120, 160)
+    target = torch.zeros(1, 120, 160)
+    target[zone] = 1.0  # an unknown tool in the mask: no penalty in the zone
+    assert silhouette_loss(sil, target, zone).item() == 0.0 and silhouette_loss(sil, target).item() > 0
+    sil[zone] = 1.0
+    target[:] = 0.0  # silhouette where the mask has nothing: penalised everywhere
+    assert silhouette_loss(sil, target, zone).item() > 0

@@ -2,7 +2,7 @@
 
 Starting from the PnP estimate, a left-multiplied SE(3) correction is optimised (Adam) so that the
 differentiable silhouettes of the robot, posed by FK for a few frames of the episode, match the
-keypoint network's predicted robot masks.
+keypoint network's predicted robot masks. The tool is left out (see `render.silhouette.tool_zone`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import torch
 
 from ctrnetx.geometry.intrinsics import Intrinsics
 from ctrnetx.geometry.se3 import axis_angle_to_matrix, make_transform
-from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, render_silhouette
+from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, arm_links, render_silhouette, silhouette_loss, tool_zone
 from ctrnetx.robot.model import Robot
 
 
@@ -25,6 +25,7 @@ class RefineConfig:
     iterations: int = 40
     lr: float = 3e-3
     min_mask_px: int = 20  # frames whose predicted mask is smaller are skipped
+    ignore_tool: bool = True  # render without the tool; mask pixels near the flange are not penalised
 
 
 def soft_iou(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -48,7 +49,7 @@ def refine_pose(robot: Robot, T0: np.ndarray, joints: np.ndarray, masks: np.ndar
     K = torch.tensor(intr.resized(w, h).K, dtype=torch.float32)
     target = torch.tensor(masks[pick], dtype=torch.float32)
     q = torch.tensor(joints[pick], dtype=torch.float32)
-    meshes = meshes or RobotMeshes(robot, SilhouetteSettings())
+    meshes = meshes or RobotMeshes(robot, SilhouetteSettings(), links=arm_links(robot) if cfg.ignore_tool else None)
     T0_t = torch.tensor(T0, dtype=torch.float32)
     delta = torch.zeros(6, requires_grad=True)
     opt = torch.optim.Adam([delta], lr=cfg.lr)
@@ -61,8 +62,10 @@ def refine_pose(robot: Robot, T0: np.ndarray, joints: np.ndarray, masks: np.ndar
         before = soft_iou(render_silhouette(robot, meshes, q, T0_t, K, h, w), target)
     best, best_loss = T0_t.clone(), float("inf")
     for _ in range(cfg.iterations):
-        sil = render_silhouette(robot, meshes, q, pose(), K, h, w)
-        loss = ((sil - target) ** 2).mean()
+        T = pose()
+        sil = render_silhouette(robot, meshes, q, T, K, h, w)
+        zone = tool_zone(robot, q, T.detach(), K, h, w) if cfg.ignore_tool else None
+        loss = silhouette_loss(sil, target, zone)
         if loss.item() < best_loss:
             best_loss, best = loss.item(), pose().detach().clone()
         opt.zero_grad()

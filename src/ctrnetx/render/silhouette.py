@@ -141,3 +141,38 @@ def render_silhouette(robot: Robot, meshes: RobotMeshes, q: torch.Tensor, T_cam_
     T = T_cam_base.expand(vb.shape[0], 4, 4) if T_cam_base.dim() == 2 else T_cam_base
     vc = vb @ T[:, :3, :3].transpose(-1, -2) + T[:, None, :3, 3]
     return soft_silhouette(vc, meshes.faces, K.to(vc.dtype), height, width, settings)
+
+
+def arm_links(robot: Robot) -> list[str]:
+    """The robot's links without its mounted tool: what every installation shares."""
+    return [ln for ln in robot.link_names if ln not in robot.tool_links]
+
+
+def tool_zone(robot: Robot, q: torch.Tensor, T_cam_base: torch.Tensor, K: torch.Tensor, height: int, width: int, radius_m: float = 0.15) -> torch.Tensor:
+    """Pixels `(B, H, W)` bool within `radius_m` (projected) of the flange: where an unknown tool
+    may be. Empty when the robot has no `flange_link`."""
+    B = q.shape[0]
+    if not robot.flange_link:
+        return torch.zeros(B, height, width, dtype=torch.bool)
+    with torch.no_grad():
+        T_bl = robot.forward_kinematics(q.double())[:, robot.link_index(robot.flange_link)]  # (B, 4, 4)
+        p = (T_cam_base.double() @ T_bl)[:, :3, 3]  # (B, 3) camera frame
+        z = p[:, 2].clamp_min(1e-3)
+        Kd = K.double()
+        u = Kd[0, 0] * p[:, 0] / z + Kd[0, 2]
+        v = Kd[1, 1] * p[:, 1] / z + Kd[1, 2]
+        r = Kd[0, 0] * radius_m / z
+        ys = torch.arange(height, dtype=torch.float64)[None, :, None]
+        xs = torch.arange(width, dtype=torch.float64)[None, None, :]
+        zone = (xs - u[:, None, None]) ** 2 + (ys - v[:, None, None]) ** 2 <= (r[:, None, None]) ** 2
+        return zone & (p[:, 2] > 1e-3)[:, None, None]
+
+
+def silhouette_loss(sil: torch.Tensor, target: torch.Tensor, zone: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared difference of a rendered silhouette and a target mask `(B, H, W)`; inside
+    `zone` (the tool's region) only silhouette beyond the target counts, so whatever tool is
+    mounted is neither required nor penalised."""
+    d = (sil - target) ** 2
+    if zone is not None:
+        d = torch.where(zone, torch.relu(sil - target) ** 2, d)
+    return d.mean()

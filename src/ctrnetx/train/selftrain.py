@@ -5,7 +5,8 @@ frames of one episode, detects keypoints (DARK values, soft-argmax gradients), p
 confident keypoints of visible parts into one differentiable weighted Gauss-Newton PnP
 (`geometry.pnp_torch`) started from the episode's current estimate, renders the robot's silhouette
 at that pose in every frame (`render.silhouette`) and compares it with the robot mask predicted by
-the frozen starting model. The loss flows back through the PnP into the keypoints. A step is
+the frozen starting model. The tool is left out of the silhouette and mask pixels near the flange
+are not penalised, since the mounted gripper is rarely the one in the URDF. The loss flows back through the PnP into the keypoints. A step is
 weighted by `exp(-reprojection error / scale)`, so frames whose keypoints disagree with any single
 pose teach little. The episode estimates follow the detached PnP results.
 
@@ -38,7 +39,7 @@ from ctrnetx.models.store import load_model, save_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection
 from ctrnetx.pipeline.detect import network_input_size, prepare
 from ctrnetx.pipeline.visibility import decide
-from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, render_silhouette
+from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, arm_links, render_silhouette, silhouette_loss, tool_zone
 from ctrnetx.robot.spec import load_robot
 
 
@@ -56,6 +57,7 @@ class SelfTrainConfig:
     reprojection_scale: float = 0.01  # of the image diagonal: weight exp(-err / (scale * diag))
     checkpoint_every: int = 25
     seed: int = 0
+    ignore_tool: bool = True  # render without the tool and do not penalise mask pixels near the flange
 
 
 @dataclass
@@ -123,7 +125,8 @@ def selftrain_step(model: KeypointNet, robot, meshes: RobotMeshes, state: _Episo
     h, w_px = target.shape[1:]
     K_mask = torch.tensor(intr.resized(w_px, h).K, dtype=torch.float32)
     sil = render_silhouette(robot, meshes, q.float(), T[0].float(), K_mask, h, w_px)
-    mask_loss = ((sil - target) ** 2).mean()
+    zone = tool_zone(robot, q, T[0].detach(), K_mask, h, w_px) if cfg.ignore_tool else None
+    mask_loss = silhouette_loss(sil, target, zone)
     if not mask_loss.requires_grad:  # no triangle lands in the image at this pose: nothing to learn
         return torch.zeros((), requires_grad=True), {"keypoints": n_used, "skipped": True, "reason": "robot outside the view at the estimate"}, state.T
     inter = (sil * target).sum()
@@ -176,7 +179,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
     usable = [i for i, s in enumerate(states) if s is not None]
     if not usable:
         raise InputError("no episode has a first estimate to start from; self-training needs the starting model to find the robot")
-    meshes = RobotMeshes(robot, SilhouetteSettings())
+    meshes = RobotMeshes(robot, SilhouetteSettings(), links=arm_links(robot) if cfg.ignore_tool else None)
     _freeze_batchnorm(model)
     model.eval()
     params = [p for p in model.parameters() if p.requires_grad]
