@@ -89,7 +89,7 @@ def test_tool_zone_covers_the_flange_and_the_loss_ignores_extra_mask_there(panda
     from ctrnetx.render.silhouette import arm_links, silhouette_loss, tool_zone
 
     assert not set(arm_links(panda)) & set(panda.tool_links) and "panda_link7" in arm_links(panda)
-    q = torch.tensor([panda.default_home()], dtype=torch.float64)
+    q = torch.as_tensor(panda.default_home(), dtype=torch.float64)[None]
     T = inverse(look_at(torch.tensor([1.6, 0.0, 0.6], dtype=torch.float64), torch.tensor([0.0, 0.0, 0.4], dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)))
     K = torch.tensor([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]], dtype=torch.float64)
     zone = tool_zone(panda, q, T, K, 120, 160)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ctrnetx.geometry.intrinsics import project_points
 from ctrnetx.render.mesh_cache import decimated_urdf
 from ctrnetx.robot.mesh import load_mesh
 from ctrnetx.robot.model import Robot
@@ -158,10 +159,9 @@ def tool_zone(robot: Robot, q: torch.Tensor, T_cam_base: torch.Tensor, K: torch.
         T_bl = robot.forward_kinematics(q.double())[:, robot.link_index(robot.flange_link)]  # (B, 4, 4)
         p = (T_cam_base.double() @ T_bl)[:, :3, 3]  # (B, 3) camera frame
         z = p[:, 2].clamp_min(1e-3)
-        Kd = K.double()
-        u = Kd[0, 0] * p[:, 0] / z + Kd[0, 2]
-        v = Kd[1, 1] * p[:, 1] / z + Kd[1, 2]
-        r = Kd[0, 0] * radius_m / z
+        uv = project_points(torch.cat([p[:, :2], z[:, None]], -1)[:, None], K.double())[:, 0]  # (B, 2)
+        u, v = uv[:, 0], uv[:, 1]
+        r = K[0, 0].double() * radius_m / z
         ys = torch.arange(height, dtype=torch.float64)[None, :, None]
         xs = torch.arange(width, dtype=torch.float64)[None, None, :]
         zone = (xs - u[:, None, None]) ** 2 + (ys - v[:, None, None]) ** 2 <= (r[:, None, None]) ** 2
