@@ -19,7 +19,7 @@ def run_cli(*args, cwd=None):
 def test_help_lists_every_command():
     r = run_cli("--help")
     assert r.returncode == 0
-    for cmd in ("synth", "train", "calibrate", "demo", "robot"):
+    for cmd in ("synth", "train", "calibrate", "demo", "robot", "selftrain", "convert", "evaluate"):
         assert cmd in r.stdout
     v = run_cli("--version")
     assert v.returncode == 0 and v.stdout.startswith("ctrnetx ")
@@ -126,6 +126,11 @@ def test_bad_options(tmp_path):
     _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--regime", "bogus", "--num", "1"), "unknown regime")
     _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--size", "12by3"), "size")
     _assert_one_line_error(run_cli("robot", "no_such_robot"), "unknown robot")
+    bad = tmp_path / "settings.yaml"
+    bad.write_text("randomization: {lighting: {p_shadows: 1}}\n")
+    _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--settings", str(bad)), "unknown setting randomization.lighting.p_shadows")
+    _assert_one_line_error(run_cli("selftrain", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "run")), "no episodes")
+    _assert_one_line_error(run_cli("convert", str(tmp_path), "--format", "ctrnetx-panda", "--out", str(tmp_path / "ep")), "info.json")
 
 
 def test_calibrate_all_records_failures_and_resumes(good_episode, tmp_path, random_model):
