@@ -2,7 +2,8 @@
 
 Starting from the PnP estimate, a left-multiplied SE(3) correction is optimised (Adam) so that the
 differentiable silhouettes of the robot, posed by FK for a few frames of the episode, match the
-keypoint network's predicted robot masks. The tool is left out (see `render.silhouette.tool_zone`).
+keypoint network's predicted robot masks. `ignore_tool` leaves the tool out (see
+`render.silhouette.tool_zone`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ class RefineConfig:
     iterations: int = 40
     lr: float = 3e-3
     min_mask_px: int = 20  # frames whose predicted mask is smaller are skipped
-    ignore_tool: bool = True  # render without the tool; mask pixels near the flange are not penalised
+    # render without the tool and do not penalise mask pixels near the flange; measured worse than
+    # rendering the URDF's hand, even on episodes with other tools (README), so off by default
+    ignore_tool: bool = False
 
 
 def soft_iou(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -57,7 +57,7 @@ class SelfTrainConfig:
     reprojection_scale: float = 0.01  # of the image diagonal: weight exp(-err / (scale * diag))
     checkpoint_every: int = 25
     seed: int = 0
-    ignore_tool: bool = True  # render without the tool and do not penalise mask pixels near the flange
+    ignore_tool: bool = True  # render without the tool, no penalty near the flange (chosen on validation episodes)
 
 
 @dataclass
