@@ -33,11 +33,17 @@ def test_kabsch_recovers_transform():
     assert np.allclose(kabsch(p, p @ T[:3, :3].T + T[:3, 3]), T, atol=1e-9)
 
 
-def _make_dream_dir(ep_dir, panda, dst):
+def _source(ep_dir, panda, dst):
+    """The episode, its true T_cam_base, and a new empty folder `dst`."""
     ep = load_episode(ep_dir, panda.joint_names)
     with open(os.path.join(ep_dir, "ground_truth.json")) as f:
         T = np.asarray(json.load(f)["T_cam_base"])
     os.makedirs(dst)
+    return ep, T
+
+
+def _make_dream_dir(ep_dir, panda, dst):
+    ep, T = _source(ep_dir, panda, dst)
     intr = ep.intrinsics
     with open(os.path.join(dst, "_camera_settings.json"), "w") as f:
         json.dump({"camera_settings": [{"intrinsic_settings": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy}, "captured_image_size": {"width": intr.width, "height": intr.height}}]}, f)
@@ -87,10 +93,7 @@ def test_plain_folder(synthetic_episode, panda, tmp_path):
 def _make_ctrnetx_panda_dir(ep_dir, panda, dst):
     import cv2
 
-    ep = load_episode(ep_dir, panda.joint_names)
-    with open(os.path.join(ep_dir, "ground_truth.json")) as f:
-        T = np.asarray(json.load(f)["T_cam_base"])
-    os.makedirs(dst)
+    ep, T = _source(ep_dir, panda, dst)
     steps = {}
     for i in range(len(ep)):
         name = f"panda_1_f{i}.png"

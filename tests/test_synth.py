@@ -169,6 +169,9 @@ def test_settings_overrides_change_one_field_and_refuse_typos():
         apply_overrides(base, {"randomization": {"lighting": {"p_shadows": 1}}})
     with pytest.raises(InputError, match="must be a number"):
         apply_overrides(base, {"randomization": {"lighting": {"p_shadow": "often"}}})
+    with pytest.raises(InputError, match="whole number"):
+        apply_overrides(base, {"randomization": {"background": {"num_textures": 2.5}}})
+    assert apply_overrides(base, {"randomization": {"background": {"num_textures": 8.0}}}).randomization.background.num_textures == 8
     with pytest.raises(InputError, match="list of 2"):
         apply_overrides(base, {"randomization": {"lighting": {"ambient": [0.1]}}})
     with pytest.raises(InputError, match="own command-line option"):

@@ -24,7 +24,9 @@ def _coerce(current, value, where: str):
     if isinstance(current, (int, float)) and not isinstance(current, bool):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"setting {where} must be a number, got {value!r}")
-        return type(current)(value) if isinstance(current, float) or float(value).is_integer() else value
+        if isinstance(current, int) and not float(value).is_integer():
+            raise InputError(f"setting {where} must be a whole number, got {value!r}")
+        return type(current)(value)
     if isinstance(current, tuple):
         if not isinstance(value, (list, tuple)) or len(value) != len(current):
             raise InputError(f"setting {where} must be a list of {len(current)} values, got {value!r}")

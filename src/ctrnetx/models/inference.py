@@ -54,7 +54,8 @@ _cache: "weakref.WeakKeyDictionary[KeypointNet, tuple[tuple, KeypointNet]]" = we
 
 
 def _signature(model: KeypointNet) -> tuple:
-    return tuple(t._version for t in model.state_dict(keep_vars=True).values()) + (id(model.state_dict(keep_vars=True)["heatmap_head.weight"]),)
+    """Changes when any weight or statistic is replaced or updated in place."""
+    return tuple((id(t), t._version) for t in model.state_dict(keep_vars=True).values())
 
 
 def inference_model(model: KeypointNet) -> KeypointNet:
