@@ -66,3 +66,69 @@ def test_robot_segmentation_and_depth(panda):
         assert panda.link_index("panda_hand") not in r.render(intr, T).seg
     finally:
         r.close()
+
+
+def _table_scene():
+    from ctrnetx.data.scenes import look_at
+    from ctrnetx.render.synthetic import Rendered
+
+    intr = Intrinsics(100.0, 100.0, 79.5, 59.5, 160, 120)
+    T = look_at([1.2, 0.0, 0.5], [0.0, 0.0, 0.0])
+    frame = Rendered(np.zeros((120, 160, 3), np.uint8), np.full((120, 160), BACKGROUND, np.int16), np.full((120, 160), np.inf))
+    return intr, T, frame
+
+
+def test_table_pixels_lie_on_the_plane_and_stay_behind_nearer_ones():
+    from ctrnetx.render.synthetic import OTHER_OBJECT, Light
+    from ctrnetx.render.table import Table, draw_table
+
+    intr, T, frame = _table_scene()
+    frame.seg[40:80, 60:100] = 3  # something nearer than the table
+    frame.depth[40:80, 60:100] = 0.5
+    table = Table(height_m=-0.01, centre_xy=(0.1, 0.0), half_size_m=0.5, yaw_rad=0.3, texture=np.full((8, 8, 3), 200, np.uint8))
+    out = draw_table(table, Light(), intr, T, frame)
+    on_table = out.seg == OTHER_OBJECT
+    assert 0.1 < on_table.mean() < 0.9
+    assert (out.seg[40:80, 60:100] == 3).all() and (out.depth[40:80, 60:100] == 0.5).all()
+    vs, us = np.nonzero(on_table)
+    z = out.depth[vs, us]
+    p_cam = np.stack([(us - intr.cx) / intr.fx * z, (vs - intr.cy) / intr.fy * z, z], -1)
+    p_base = (p_cam - T[:3, 3]) @ T[:3, :3]
+    assert np.abs(p_base[:, 2] + 0.01).max() < 1e-4
+    c, s = np.cos(0.3), np.sin(0.3)
+    local = np.stack([c * (p_base[:, 0] - 0.1) + s * p_base[:, 1], -s * (p_base[:, 0] - 0.1) + c * p_base[:, 1]], -1)
+    assert np.abs(local).max() < 0.5 + 1e-4
+    assert out.rgb[on_table].mean() > 20 and (out.rgb[~on_table & (out.seg == BACKGROUND)] == 0).all()
+
+
+def test_shadow_falls_away_from_the_light():
+    from ctrnetx.render.synthetic import Light
+    from ctrnetx.render.table import Table, shadow_on_table
+
+    intr, T, _ = _table_scene()
+    table = Table(height_m=0.0, centre_xy=(0.0, 0.0))
+    cube = np.array([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (0.25, 0.35)])
+    light = Light(direction=(0.0, 1.0, 1.0))  # the light is towards +y and up: the shadow falls towards -y
+    shadow = shadow_on_table(table, light, intr, T, cube, [np.arange(len(cube))])
+
+    def pixel(p):
+        c = T[:3, :3] @ np.asarray(p) + T[:3, 3]
+        return int(round(intr.fy * c[1] / c[2] + intr.cy)), int(round(intr.fx * c[0] / c[2] + intr.cx))
+
+    assert shadow[pixel([0.0, -0.3, 0.0])] == 255
+    assert shadow[pixel([0.0, 0.3, 0.0])] == 0 and shadow[pixel([0.0, 0.0, 0.0])] == 0
+
+
+def test_image_degradation_noise_and_contrast_keep_their_meaning():
+    from ctrnetx.render.randomize import ImageConfig, degrade_image
+
+    plain = dict(brightness=0.0, saturation=0.0, hue_deg=0.0, p_blur=0.0, p_motion_blur=0.0, p_jpeg=0.0)
+    grey = np.full((120, 160, 3), 128, np.uint8)
+    noisy = degrade_image(grey, np.random.default_rng(0), ImageConfig(contrast=0.0, noise_std=(8.0, 8.0), **plain)).astype(float)
+    assert np.allclose((noisy - noisy.mean((0, 1))).std((0, 1)), 8.0, atol=0.4)  # every channel, in 0-255 units
+    halves = np.concatenate([np.full((120, 80, 3), 64, np.uint8), np.full((120, 80, 3), 192, np.uint8)], 1)
+    for seed in range(5):
+        out = degrade_image(halves, np.random.default_rng(seed), ImageConfig(contrast=0.5, noise_std=(0.0, 0.0), **plain)).astype(float)
+        dark, light = out[:, :80].mean(), out[:, 80:].mean()
+        assert abs((dark + light) / 2 - 128) < 8  # contrast turns about the mean (white balance moves it a little)
+        assert 0.5 * 128 - 8 < light - dark < 1.5 * 128 + 8

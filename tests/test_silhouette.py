@@ -85,12 +85,12 @@ def test_recovers_a_perturbed_pose(panda, meshes):
 def test_tool_zone_covers_the_flange_and_the_loss_ignores_extra_mask_there(panda):
     import torch
 
-    from ctrnetx.geometry.se3 import inverse, look_at
+    from ctrnetx.data.scenes import look_at
     from ctrnetx.render.silhouette import arm_links, silhouette_loss, tool_zone
 
     assert not set(arm_links(panda)) & set(panda.tool_links) and "panda_link7" in arm_links(panda)
     q = torch.as_tensor(panda.default_home(), dtype=torch.float64)[None]
-    T = inverse(look_at(torch.tensor([1.6, 0.0, 0.6], dtype=torch.float64), torch.tensor([0.0, 0.0, 0.4], dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)))
+    T = torch.tensor(look_at([1.6, 0.0, 0.6], [0.0, 0.0, 0.4]))
     K = torch.tensor([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]], dtype=torch.float64)
     zone = tool_zone(panda, q, T, K, 120, 160)
     flange = (T @ panda.forward_kinematics(q)[0, panda.link_index(panda.flange_link)])[:3, 3]

@@ -176,3 +176,23 @@ def test_settings_overrides_change_one_field_and_refuse_typos():
         apply_overrides(base, {"randomization": {"lighting": {"ambient": [0.1]}}})
     with pytest.raises(InputError, match="own command-line option"):
         apply_overrides(base, {"width": 64}, locked=("width",))
+
+
+def test_two_workers_make_the_same_data_as_one_in_a_process_that_used_torch(tmp_path):
+    import subprocess
+    import sys
+
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    script = (
+        "import torch\n"
+        "from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate\n"
+        "(torch.randn(2000, 2000) * 2).sum()\n"  # starts torch's thread pool in this process
+        "cfg = config_from_options('partial', 96, 72, 5)\n"
+        f"generate(SynthJob({one!r}, 8, seed=7, workers=1), cfg, progress=False)\n"
+        f"generate(SynthJob({two!r}, 8, seed=7, workers=2), cfg, progress=False)\n"
+    )
+    subprocess.run([sys.executable, "-c", script], timeout=300, check=True)  # a worker that hangs fails here
+    for i in range(8):
+        for a, b in zip(frame_paths(one, i), frame_paths(two, i)):
+            with open(a, "rb") as fa, open(b, "rb") as fb:
+                assert fa.read() == fb.read(), f"{os.path.basename(a)} differs between 1 and 2 workers"

@@ -19,8 +19,10 @@ def write_atomic_bytes(path: str, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def write_json(path: str, obj) -> None:
-    write_atomic_bytes(path, (json.dumps(obj, indent=1) + "\n").encode())
+def write_json(path: str, obj, compact: bool = False) -> None:
+    """Write JSON atomically; `compact` writes one line (several times faster for large records)."""
+    text = json.dumps(obj, separators=(",", ":")) if compact else json.dumps(obj, indent=1)
+    write_atomic_bytes(path, (text + "\n").encode())
 
 
 def write_image(path: str, rgb: np.ndarray, jpeg_quality: int = 95) -> None:

@@ -10,7 +10,6 @@ import numpy as np
 import torch
 
 from ctrnetx.geometry.intrinsics import Intrinsics
-from ctrnetx.geometry.se3 import inverse, look_at
 from ctrnetx.render.randomize import CameraConfig
 from ctrnetx.robot.model import Robot
 
@@ -86,12 +85,30 @@ def sample_intrinsics(rng: np.random.Generator, width: int, height: int, cfg: Ca
     return Intrinsics(float(fx), float(fy), float(cx), float(cy), width, height)
 
 
+def look_at(eye, target, roll_rad: float = 0.0) -> np.ndarray:
+    """`T_cam_base` `(4, 4)` of an OpenCV camera at `eye` looking at `target` (`(3,)`, m, base frame).
+
+    The camera's +z points at the target and +y roughly down (base -z); `roll_rad` turns the
+    camera about its own z axis.
+    """
+    eye, target = np.asarray(eye, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.array([z[1], -z[0], 0.0])  # z x up, with up = base +z
+    if np.linalg.norm(x) < 1e-9:  # looking straight up or down: z x base +x
+        x = np.array([0.0, z[2], -z[1]])
+    x /= np.linalg.norm(x)
+    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
+    c, s = np.cos(roll_rad), np.sin(roll_rad)
+    R_base_cam = np.stack([x, y, z], 1) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = R_base_cam.T
+    T[:3, 3] = -R_base_cam.T @ eye
+    return T
+
+
 def _camera_pose(eye: np.ndarray, target: np.ndarray, rng: np.random.Generator, roll_deg: float) -> np.ndarray:
-    T_base_cam = look_at(torch.tensor(eye), torch.tensor(target), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).numpy()
-    roll = np.radians(rng.normal(0, roll_deg))
-    Rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
-    T_base_cam[:3, :3] = T_base_cam[:3, :3] @ Rz
-    return inverse(torch.tensor(T_base_cam)).numpy()
+    return look_at(eye, target, np.radians(rng.normal(0, roll_deg)))
 
 
 def _project(T_cam_base: np.ndarray, intr: Intrinsics, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

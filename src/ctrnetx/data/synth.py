@@ -30,12 +30,15 @@ from ctrnetx.render.randomize import (
     procedural_image,
     random_color,
 )
+from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings
 from ctrnetx.render.synthetic import (
     BACKGROUND,
     Light,
+    Rendered,
     RenderSettings,
     SyntheticRenderer,
 )
+from ctrnetx.render.table import Table, draw_table, shadow_on_table
 from ctrnetx.robot.model import Robot
 
 
@@ -73,6 +76,13 @@ class Scene:
     tool_mode: str  # "original", "none" or "stand_in"
     tool_opening: float
     stand_in: list = field(default_factory=list)  # [(prop, T_flange_prop, rgba)]
+    table: Table | None = None
+
+
+def _link_pixel_counts(seg: np.ndarray, num_links: int) -> np.ndarray:
+    """Pixels per link `(L,)` in a segmentation (see `render.synthetic`; negative values ignored)."""
+    counts = np.bincount((seg.ravel().astype(np.int32) + 2), minlength=num_links + 2)
+    return counts[2 : num_links + 2]
 
 
 class SampleMaker:
@@ -91,16 +101,40 @@ class SampleMaker:
         self.photos = list_photos(cfg.randomization.background.photo_dir)
         self._tex_dir = tempfile.mkdtemp(prefix="ctrnetx-tex-")
         tex_rng = np.random.default_rng(12345)
-        self.textures = []
+        self.textures, self.texture_images = [], []
         for k in range(cfg.randomization.background.num_textures):
             path = os.path.join(self._tex_dir, f"tex{k:02d}.png")
-            cv2.imwrite(path, procedural_image(tex_rng, 128, 128)[..., ::-1])
+            image = procedural_image(tex_rng, 128, 128)
+            cv2.imwrite(path, image[..., ::-1])
             self.textures.append(path)
+            self.texture_images.append(image)
+        # coarse meshes, posed per frame, for the robot's shadow on a table
+        coarse = SilhouetteSettings(max_faces_per_mesh=cfg.render.coarse_max_faces, cache_dir=cfg.render.cache_dir)
+        meshes = RobotMeshes(robot, coarse, [ln for ln in robot.link_names if robot.meshes(ln)])
+        self._coarse_vertices = meshes.vertices.numpy()  # (V, 3) in link frames
+        self._coarse_vertex_link = meshes.link_of_vertex.numpy()
+        links = np.unique(self._coarse_vertex_link)
+        tool = {robot.link_index(ln) for ln in robot.tool_links}
+        groups = {int(k): np.nonzero(self._coarse_vertex_link == k)[0] for k in links}
+        self._shadow_groups = {True: list(groups.values()), False: [g for k, g in groups.items() if k not in tool]}  # with / without the tool
+        self._last_fk: tuple | None = None
         self._tool_joints = [j.name for j in robot.urdf.joints if j.type == "prismatic" and j.child in robot.tool_links and j.mimic is None]
 
     # ------------------------------------------------------------------ scene
-    def _robot_points(self, q: np.ndarray) -> np.ndarray:
-        return self.robot.keypoints(torch.as_tensor(q[None], dtype=torch.float64), "links")[0].numpy()
+    def _link_poses(self, q: np.ndarray, extra: dict[str, float]) -> torch.Tensor:
+        """FK `(1, L, 4, 4)` of `q (J,)`; the last result is kept, as camera placement and
+        labelling of one frame ask for the same pose."""
+        key = (np.asarray(q, dtype=np.float64).tobytes(), tuple(sorted(extra.items())))
+        if self._last_fk is None or self._last_fk[0] != key:
+            self._last_fk = (key, self.robot.forward_kinematics(torch.as_tensor(q[None], dtype=torch.float64), extra))
+        return self._last_fk[1]
+
+    def _tool_extra(self, scene: Scene | None) -> dict[str, float]:
+        return {name: scene.tool_opening for name in self._tool_joints} if scene is not None else {}
+
+    def _robot_points(self, q: np.ndarray, scene: Scene | None = None) -> np.ndarray:
+        """Link origins `(L, 3)` in the base frame (m)."""
+        return self._link_poses(q, self._tool_extra(scene))[0, :, :3, 3].numpy()
 
     def new_scene(self, rng: np.random.Generator, q_ref: np.ndarray, regime: str) -> Scene:
         cfg, rz = self.cfg, self.cfg.randomization
@@ -128,15 +162,14 @@ class SampleMaker:
     def reframe(self, rng: np.random.Generator, scene: Scene, q_ref: np.ndarray, regime: str) -> Scene:
         """The same scene seen by a newly drawn camera (intrinsics and pose)."""
         intr = sample_intrinsics(rng, self.cfg.width, self.cfg.height, self.cfg.randomization.camera)
-        pts = self._robot_points(q_ref)
+        pts = self._robot_points(q_ref, scene)
         T = camera_full(pts, intr, rng) if regime == "full" else camera_partial(pts, intr, rng)
         bg = background_image(rng, self.cfg.width, self.cfg.height, self.photos, self.cfg.randomization.background)
-        return Scene(intr, T, scene.light, bg, scene.tool_mode, scene.tool_opening, scene.stand_in)
+        return Scene(intr, T, scene.light, bg, scene.tool_mode, scene.tool_opening, scene.stand_in, scene.table)
 
     def _randomise_robot(self, rng: np.random.Generator) -> None:
         ap = self.cfg.randomization.appearance
         r = self.renderer
-        r.reset_appearance()
         original = rng.random() < ap.p_original_colors
         palette = [random_color(rng) for _ in range(3)]
         for link in self.robot.link_names:
@@ -183,11 +216,13 @@ class SampleMaker:
         cl = self.cfg.randomization.clutter
         r = self.renderer
         r.hide_all_props()
+        scene.table = None
         if rng.random() < cl.p_table:
-            T = np.eye(4)
-            T[:3, 3] = [rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(*cl.table_height_m) - 0.005]
-            tex = self.textures[int(rng.integers(len(self.textures)))] if rng.random() < 0.6 else None
-            r.place_prop(r.table, T, (*random_color(rng), 1.0), tex)
+            centre = (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.3, 0.3)))
+            height = float(rng.uniform(*cl.table_height_m))
+            tex = self.texture_images[int(rng.integers(len(self.textures)))] if rng.random() < 0.6 else None
+            colour = tuple(float(c) for c in random_color(rng))
+            scene.table = Table(height, centre, 1.0, float(rng.uniform(0, np.pi / 2)), colour, tex, float(rng.uniform(*cl.table_tile_m)), float(rng.uniform(4, 64)))
         T_base_cam = np.linalg.inv(scene.T_cam_base)
         eye = T_base_cam[:3, 3]
         n = int(rng.integers(cl.num_distractors[0], cl.num_distractors[1] + 1))
@@ -212,25 +247,27 @@ class SampleMaker:
     def render_frame(self, rng: np.random.Generator, scene: Scene, q: np.ndarray) -> dict:
         """Render and label the robot at joints `q (J,)` in `scene`. Returns image, seg and labels."""
         cfg = self.cfg
-        extra = {name: scene.tool_opening for name in self._tool_joints}
+        extra = self._tool_extra(scene)
         self.renderer.set_joints(q, extra)
         self.aux_renderer.set_joints(q, extra)
-        T_base_link = self.robot.forward_kinematics(torch.as_tensor(q[None], dtype=torch.float64), extra)
+        T_base_link = self._link_poses(q, extra)
         if scene.stand_in:
             T_flange = T_base_link[0, self.robot.link_index(self.robot.flange_link)].numpy()
             for prop, T_fp, rgba in scene.stand_in:
                 self.renderer.attach_tool_part(prop, T_flange @ T_fp, self.robot.flange_link, rgba)
         total_px = self._part_areas(scene)
         out = self.renderer.render(scene.intr, scene.T_cam_base, scene.light)
-        rgb = np.where((out.seg == BACKGROUND)[..., None], scene.background, out.rgb)
-        rgb = degrade_image(rgb, rng, cfg.randomization.image)
+        out = Rendered(np.where((out.seg == BACKGROUND)[..., None], scene.background, out.rgb), out.seg, out.depth)
+        if scene.table is not None:
+            out = self._draw_table(scene, T_base_link, out)
+        rgb = degrade_image(out.rgb, rng, cfg.randomization.image)
         labels = {"keypoints": {}, "parts": {}}
         for set_name in cfg.labels.keypoint_sets:
             labels["keypoints"][set_name] = self._keypoint_labels(set_name, T_base_link, scene, out.depth)
         scale = (cfg.width * cfg.height) / (320 * 240)
+        link_px = _link_pixel_counts(out.seg, len(self.robot.link_names))
         for part, links in self.robot.parts.items():
-            idx = [self.robot.link_index(ln) for ln in links]
-            visible = int(np.isin(out.seg, idx).sum())
+            visible = int(sum(link_px[self.robot.link_index(ln)] for ln in links))
             total = max(float(total_px.get(part, 0.0)), float(visible))
             frac = visible / total if total > 0 else 0.0
             labels["parts"][part] = {
@@ -241,6 +278,18 @@ class SampleMaker:
             }
         return {"rgb": rgb, "seg": out.seg, "labels": labels, "extra_joints": extra}
 
+    def _posed_coarse(self, T_base_link: torch.Tensor) -> np.ndarray:
+        """Coarse mesh vertices `(V, 3)` in the base frame for link poses `(1, L, 4, 4)`."""
+        T = T_base_link[0].numpy()[self._coarse_vertex_link]  # (V, 4, 4)
+        return np.einsum("vij,vj->vi", T[:, :3, :3], self._coarse_vertices) + T[:, :3, 3]
+
+    def _draw_table(self, scene: Scene, T_base_link: torch.Tensor, frame: Rendered) -> Rendered:
+        shadow = None
+        if scene.light.shadow:
+            groups = self._shadow_groups[scene.tool_mode == "original"]
+            shadow = shadow_on_table(scene.table, scene.light, scene.intr, scene.T_cam_base, self._posed_coarse(T_base_link), groups)
+        return draw_table(scene.table, scene.light, scene.intr, scene.T_cam_base, frame, shadow, blur_px=0.4 + scene.intr.width / 320)
+
     def _part_areas(self, scene: Scene) -> dict[str, float]:
         """Pixels each part would cover with no occluders and no image border (wide render)."""
         lc = self.cfg.labels
@@ -248,9 +297,9 @@ class SampleMaker:
         W, H = max(8, intr.width // 2), max(8, intr.height // 2)
         s = lc.aux_scale
         aux = Intrinsics(intr.fx / s, intr.fy / s, W / 2 - 0.5 + (intr.cx - intr.width / 2 + 0.5) / s, H / 2 - 0.5 + (intr.cy - intr.height / 2 + 0.5) / s, W, H)
-        seg = self.aux_renderer.render(aux, scene.T_cam_base, rgb=False).seg
+        link_px = _link_pixel_counts(self.aux_renderer.render(aux, scene.T_cam_base, rgb=False).seg, len(self.robot.link_names))
         px_area = (intr.fx / aux.fx) * (intr.fy / aux.fy)
-        return {part: float(np.isin(seg, [self.robot.link_index(ln) for ln in links]).sum() * px_area) for part, links in self.robot.parts.items()}
+        return {part: float(sum(link_px[self.robot.link_index(ln)] for ln in links) * px_area) for part, links in self.robot.parts.items()}
 
     def _keypoint_labels(self, set_name: str, T_base_link: torch.Tensor, scene: Scene, depth: np.ndarray) -> dict:
         kp = self.robot.keypoints(None, set_name, T_base_link=T_base_link)[0].numpy()

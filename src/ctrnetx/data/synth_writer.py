@@ -22,7 +22,9 @@ import os
 import shutil
 from dataclasses import asdict, dataclass
 
+import cv2
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from ctrnetx.data.episode import write_episode_files
@@ -118,7 +120,7 @@ def _make_frame_group(args: tuple[str, int, int, list[int]]) -> int:
         os.makedirs(os.path.dirname(img_p), exist_ok=True)
         write_image(img_p, frame["rgb"], jpeg_quality=92)
         write_image(seg_p, seg_to_png(frame["seg"]))
-        write_json(meta_p, _sample_meta(robot, scene, q, frame))
+        write_json(meta_p, _sample_meta(robot, scene, q, frame), compact=True)
         done += 1
     return done
 
@@ -205,7 +207,10 @@ def generate(job: SynthJob, cfg: SynthConfig, progress: bool = True) -> dict:
         for t in tasks:
             bar.update(fn(t))
     else:
-        ctx = mp.get_context("fork")
+        # a fork of this process could hang in a thread pool torch already started here; the fork
+        # server is a clean process with the modules imported once, so workers still start fast
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload([__name__])
         with ctx.Pool(job.workers, initializer=_init_pool_worker, initargs=(job.robot, cfg)) as pool:
             for n in pool.imap_unordered(fn, tasks):
                 bar.update(n)
@@ -214,6 +219,9 @@ def generate(job: SynthJob, cfg: SynthConfig, progress: bool = True) -> dict:
 
 
 def _init_pool_worker(robot_ref: str, cfg: SynthConfig) -> None:
+    # one thread per worker: the workers already fill the cores
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
     _init_worker(robot_ref, cfg)
     _worker["robot_ref"] = robot_ref
 

@@ -136,18 +136,3 @@ def rpy_to_matrix(rpy: torch.Tensor) -> torch.Tensor:
     )
 
 
-def look_at(eye: torch.Tensor, target: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
-    """`T_world_cam` `(4, 4)` of an OpenCV camera at `eye` looking at `target` (all `(3,)`, m).
-
-    The camera's +z points at the target, +y points roughly opposite to `up` (image rows go down).
-    """
-    z = target - eye
-    z = z / z.norm()
-    x = torch.linalg.cross(z, up)
-    if x.norm() < 1e-9:
-        x = torch.linalg.cross(z, torch.tensor([1.0, 0.0, 0.0], dtype=eye.dtype))
-    x = x / x.norm()
-    y = torch.linalg.cross(z, x)
-    return make_transform(torch.stack([x, y, z], -1), eye)
-
-

@@ -19,6 +19,9 @@ import numpy as np
 from ctrnetx.robot.urdf import resolve_mesh_path
 
 
+_FORMAT = "2"  # bump when the written meshes change, so old caches are not reused (2: vertex normals)
+
+
 def _parse_obj_groups(path: str):
     """-> vertices (V,3), uvs (T,2) or None, mtllib line or None, [(material, faces_v (F,3), faces_t (F,3) or None)]."""
     verts, uvs, groups = [], [], []
@@ -52,6 +55,18 @@ def _parse_obj_groups(path: str):
     return V, T, mtllib, out
 
 
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit normals `(V, 3)`: the area-weighted mean of the adjacent faces' normals, so that a
+    simplified mesh is shaded smoothly rather than showing its facets."""
+    tri = vertices[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
+    n = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(n, faces[:, k], face_n)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(length > 1e-12, n / np.maximum(length, 1e-12), np.array([0.0, 0.0, 1.0]))
+
+
 def decimate_obj(src: str, dst: str, max_faces: int) -> int:
     """Write a simplified copy of OBJ `src` to `dst` (same folder layout for its .mtl); returns faces written."""
     import fast_simplification
@@ -77,6 +92,7 @@ def decimate_obj(src: str, dst: str, max_faces: int) -> int:
         if len(nf) == 0:
             continue
         body.append("".join(f"v {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in nv))
+        body.append("".join(f"vn {a:.4f} {b:.4f} {c:.4f}\n" for a, b, c in vertex_normals(nv, nf)))
         if T is not None and ft is not None:
             # UV of each new vertex: that of the nearest original vertex of this group
             uv_of_vertex = np.zeros((len(V), 2))
@@ -88,9 +104,9 @@ def decimate_obj(src: str, dst: str, max_faces: int) -> int:
         if mat:
             body.append(f"usemtl {mat}\n")
         if T is not None and ft is not None:
-            body.append("".join(f"f {a}/{a} {b}/{b} {c}/{c}\n" for a, b, c in (nf + v_off + 1)))
+            body.append("".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in (nf + v_off + 1)))
         else:
-            body.append("".join(f"f {a} {b} {c}\n" for a, b, c in (nf + v_off + 1)))
+            body.append("".join(f"f {a}//{a} {b}//{b} {c}//{c}\n" for a, b, c in (nf + v_off + 1)))
         v_off += len(nv)
         written += len(nf)
     tmp = dst + ".tmp"
@@ -108,7 +124,7 @@ def decimated_urdf(urdf_path: str, cache_dir: str | None, max_faces: int) -> str
     """
     with open(urdf_path) as f:
         text = f.read()
-    key = hashlib.sha1((os.path.abspath(urdf_path) + text + str(max_faces)).encode()).hexdigest()[:16]
+    key = hashlib.sha1((os.path.abspath(urdf_path) + text + str(max_faces) + _FORMAT).encode()).hexdigest()[:16]
     root = os.path.join(cache_dir or os.path.join(tempfile.gettempdir(), "ctrnetx-mesh-cache"), key)
     out_urdf = os.path.join(root, os.path.basename(urdf_path))
     if os.path.exists(out_urdf):

@@ -6,6 +6,7 @@ functions draw one setting from a `numpy.random.Generator`, so a seed fixes ever
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass, field
 
@@ -46,7 +47,8 @@ class BackgroundConfig:
 @dataclass
 class ClutterConfig:
     p_table: float = 0.75
-    table_height_m: Range = (-0.02, 0.0)
+    table_height_m: Range = (-0.02, 0.0)  # top surface, base frame
+    table_tile_m: Range = (0.25, 1.2)  # side of one texture repeat on the table
     num_distractors: tuple[int, int] = (0, 6)
     p_occluder: float = 0.35  # chance that one distractor is put between camera and robot
     size_m: Range = (0.02, 0.15)
@@ -99,24 +101,33 @@ def random_color(rng: np.random.Generator) -> np.ndarray:
 
 # ---------------------------------------------------------------------- procedural images
 def _smooth_noise(rng: np.random.Generator, h: int, w: int, scale: int) -> np.ndarray:
+    """Smooth noise `(h, w, 3)` float32 in about [0, 1]: a coarse random grid, upsampled."""
     small = rng.random((max(2, h // scale), max(2, w // scale), 3)).astype(np.float32)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+
+
+def _ramp(h: int, w: int, angle: float) -> np.ndarray:
+    """`(h, w)` float32 linear ramp `(cos(angle) x + sin(angle) y) / max(h, w)`."""
+    x = np.arange(w, dtype=np.float32) * np.float32(np.cos(angle) / max(h, w))
+    y = np.arange(h, dtype=np.float32) * np.float32(np.sin(angle) / max(h, w))
+    return y[:, None] + x[None, :]
 
 
 def procedural_image(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     """A cluttered random image `(H, W, 3)` uint8: noise layers, gradients, shapes, stripes, lines."""
     h, w = height, width
     base = random_color(rng).astype(np.float32)
-    img = np.ones((h, w, 3), np.float32) * base
+    img = np.empty((h, w, 3), np.float32)
+    img[:] = base
     kind = rng.random()
     if kind < 0.35:
         for scale in rng.choice([4, 8, 16, 32, 64], size=2, replace=False):
-            img = 0.55 * img + 0.45 * _smooth_noise(rng, h, w, int(scale)) * random_color(rng)[None, None] * 1.5
+            layer = _smooth_noise(rng, h, w, int(scale))
+            layer *= (random_color(rng) * 1.5).astype(np.float32)
+            img = cv2.addWeighted(img, 0.55, layer, 0.45, 0.0)
     elif kind < 0.55:
-        gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
-        ang = rng.uniform(0, np.pi)
-        t = (np.cos(ang) * gx + np.sin(ang) * gy) / max(h, w)
-        img = img * (1 - t[..., None]) + random_color(rng)[None, None] * t[..., None]
+        t = _ramp(h, w, rng.uniform(0, np.pi))[..., None]
+        img = img + (random_color(rng).astype(np.float32) - base) * t
     elif kind < 0.7:
         period = rng.integers(4, 40)
         gy, gx = np.mgrid[0:h, 0:w]
@@ -124,9 +135,8 @@ def procedural_image(rng: np.random.Generator, width: int, height: int) -> np.nd
         stripes = ((np.cos(ang) * gx + np.sin(ang) * gy) // period) % 2
         if rng.random() < 0.5:
             stripes = ((gx // period) + (gy // period)) % 2
-        img = np.where(stripes[..., None] > 0, img, random_color(rng)[None, None]).astype(np.float32)
-    img = np.clip(img, 0, 1)
-    out = (img * 255).astype(np.uint8)
+        img[stripes == 0] = random_color(rng)
+    out = cv2.convertScaleAbs(img, alpha=255.0)  # saturating float -> uint8 (values are >= 0)
     for _ in range(int(rng.integers(0, 25))):  # clutter
         color = tuple(int(c) for c in (random_color(rng) * 255))
         x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
@@ -172,17 +182,26 @@ def list_photos(folder: str | None) -> list[str]:
     return sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.lower().endswith(exts))
 
 
+@functools.lru_cache(maxsize=128)
+def _read_photo(path: str, max_height: int) -> np.ndarray | None:
+    """A photo as BGR uint8, shrunk to at most `max_height` rows (crops never need more), cached."""
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    if img is not None and img.shape[0] > max_height:
+        scale = max_height / img.shape[0]
+        img = cv2.resize(img, (max(1, round(img.shape[1] * scale)), max_height), interpolation=cv2.INTER_AREA)
+    if img is not None:
+        img.setflags(write=False)
+    return img
+
+
 def background_image(rng: np.random.Generator, width: int, height: int, photos: list[str], cfg: BackgroundConfig) -> np.ndarray:
     """A background `(H, W, 3)` uint8: a random crop of a user photo, else a procedural image."""
     p = cfg.p_photo if cfg.photo_dir else cfg.p_builtin_photo
     if photos and rng.random() < p:
-        img = cv2.imread(photos[int(rng.integers(len(photos)))], cv2.IMREAD_COLOR)
-        if img is not None and rng.random() < 0.5:  # recolour: grey photos and colour casts
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
-            img[..., 0] = (img[..., 0].astype(np.int16) + int(rng.integers(0, 180))) % 180
-            img = cv2.cvtColor(img, cv2.COLOR_HSV2BGR)
+        # the smallest crop is 0.4 of the photo's height: keep 2.5x the output height for it
+        img = _read_photo(photos[int(rng.integers(len(photos)))], int(2.5 * height) + 1)
         if img is not None:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            hue_shift = int(rng.integers(0, 180)) if rng.random() < 0.5 else 0  # recolour: colour casts
             h, w = img.shape[:2]
             s = rng.uniform(0.4, 1.0)
             ch, cw = max(8, int(h * s)), max(8, int(min(w, h * s * width / height)))
@@ -190,25 +209,45 @@ def background_image(rng: np.random.Generator, width: int, height: int, photos: 
             crop = img[y : y + ch, x : x + cw]
             if rng.random() < 0.5:
                 crop = crop[:, ::-1]
-            return cv2.resize(np.ascontiguousarray(crop), (width, height), interpolation=cv2.INTER_AREA)
-    return procedural_image(rng, width, height)
+            out = cv2.resize(np.ascontiguousarray(crop), (width, height), interpolation=cv2.INTER_AREA)
+            if hue_shift:
+                hsv = cv2.cvtColor(out, cv2.COLOR_BGR2HSV)
+                hsv[..., 0] = (hsv[..., 0].astype(np.int16) + hue_shift) % 180
+                out = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+            return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+    # procedural backgrounds are drawn at half resolution: 4x cheaper, and as soft as an
+    # out-of-focus background
+    small = procedural_image(rng, max(8, width // 2), max(8, height // 2))
+    return cv2.resize(small, (width, height), interpolation=cv2.INTER_LINEAR)
 
 
 # ---------------------------------------------------------------------- image degradations
+def _colour_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: ImageConfig) -> np.ndarray:
+    """Brightness, contrast about the image mean, saturation and white balance on `(H, W, 3)` uint8.
+
+    All four are linear in the colour, so they are applied as one affine map (saturating to 0-255).
+    """
+    brightness = 1 + rng.uniform(-cfg.brightness, cfg.brightness)
+    contrast = 1 + rng.uniform(-cfg.contrast, cfg.contrast)
+    saturation = 1 + rng.uniform(-cfg.saturation, cfg.saturation)
+    white_balance = 1 + rng.normal(0, 0.04, 3)
+    mean = brightness * float(np.mean(cv2.mean(rgb)[:3]))
+    to_grey = np.full((3, 3), 1 / 3)
+    S = saturation * np.eye(3) + (1 - saturation) * to_grey
+    M = np.zeros((3, 4))
+    M[:, :3] = white_balance[:, None] * S * (brightness * contrast)
+    M[:, 3] = white_balance * mean * (1 - contrast)
+    return cv2.transform(rgb, M)
+
+
 def degrade_image(rgb: np.ndarray, rng: np.random.Generator, cfg: ImageConfig) -> np.ndarray:
     """Colour jitter, blur, sensor noise and JPEG artefacts on an `(H, W, 3)` uint8 image."""
-    img = rgb.astype(np.float32) / 255.0
-    img = img * (1 + rng.uniform(-cfg.brightness, cfg.brightness))
-    mean = img.mean()
-    img = (img - mean) * (1 + rng.uniform(-cfg.contrast, cfg.contrast)) + mean
-    gray = img.mean(-1, keepdims=True)
-    img = gray + (img - gray) * (1 + rng.uniform(-cfg.saturation, cfg.saturation))
-    img = img * (1 + rng.normal(0, 0.04, 3)).astype(np.float32)  # white balance
-    img = np.clip(img, 0, 1)
+    img = _colour_jitter(np.ascontiguousarray(rgb), rng, cfg)
     if cfg.hue_deg > 0:
-        hsv = cv2.cvtColor((img * 255).astype(np.uint8), cv2.COLOR_RGB2HSV).astype(np.int16)
-        hsv[..., 0] = (hsv[..., 0] + int(rng.uniform(-cfg.hue_deg, cfg.hue_deg) / 2)) % 180
-        img = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32) / 255.0
+        shift = int(rng.uniform(-cfg.hue_deg, cfg.hue_deg) / 2)
+        lut = np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, 1)
+        lut[:180, 0] = (np.arange(180) + shift) % 180
+        img = cv2.cvtColor(cv2.LUT(cv2.cvtColor(img, cv2.COLOR_RGB2HSV), lut[:, None, :]), cv2.COLOR_HSV2RGB)
     if rng.random() < cfg.p_blur:
         img = cv2.GaussianBlur(img, (0, 0), _u(rng, cfg.blur_sigma_px))
     if rng.random() < cfg.p_motion_blur:
@@ -218,13 +257,15 @@ def degrade_image(rgb: np.ndarray, rng: np.random.Generator, cfg: ImageConfig) -
         M = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
         kernel = cv2.warpAffine(kernel, M, (k, k))
         img = cv2.filter2D(img, -1, kernel / max(kernel.sum(), 1e-6))
-    std = _u(rng, cfg.noise_std) / 255.0
+    std = _u(rng, cfg.noise_std)  # 0-255 units
     if std > 0:
-        img = img + rng.normal(0, std, img.shape).astype(np.float32)
-    out = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+        noise = np.empty(img.shape, np.int16)
+        cv2.setRNGSeed(int(rng.integers(2**31)))  # OpenCV's generator, seeded from ours: same seed, same noise
+        cv2.randn(noise, (0.0, 0.0, 0.0), (std, std, std))
+        img = cv2.add(img, noise, dtype=cv2.CV_8U)
     if rng.random() < cfg.p_jpeg:
         q = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
-        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
+        ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
         if ok:
-            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
-    return out
+            img = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    return img

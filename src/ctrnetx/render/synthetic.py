@@ -46,7 +46,8 @@ class Light:
 class RenderSettings:
     near_m: float = 0.02
     far_m: float = 10.0
-    max_faces_per_mesh: int = 3000  # 0 renders the full meshes
+    max_faces_per_mesh: int = 1000  # 0 renders the full meshes
+    coarse_max_faces: int = 100  # mesh budget of the robot's shadow drawn on a table
     cache_dir: str | None = None
 
 
@@ -83,7 +84,10 @@ class _Prop:
 
 
 class SyntheticRenderer:
-    """Owns one pybullet client with the robot and a pool of props (table, distractors, tool parts)."""
+    """Owns one pybullet client with the robot and a pool of props (distractors, tool parts).
+
+    Tables are not rendered here but drawn afterwards (`render.table`): they cover many pixels.
+    """
 
     def __init__(self, robot: Robot, urdf_path: str, settings: RenderSettings | None = None, num_props: int = 8):
         self.robot = robot
@@ -102,15 +106,15 @@ class SyntheticRenderer:
             self._joint_index[info[1].decode()] = i
             self._pb_link_to_ours[i] = robot.link_index(info[12].decode())
         self._ours_to_pb = {v: k for k, v in self._pb_link_to_ours.items()}
-        # the meshes' own textures, restored by reset_appearance (-1 would not undo an override)
+        # the meshes' own textures, restored by set_link_appearance (-1 would not undo an override)
         shapes = pb.getVisualShapeData(self.body, flags=pb.VISUAL_SHAPE_DATA_TEXTURE_UNIQUE_IDS, physicsClientId=c)
         self._textures: dict[str, int] = {}
         self._white = self._white_texture()
         self._original_texture = {s[1]: (s[-1] if s[-1] >= 0 else self._white) for s in shapes}
+        self._applied_texture = dict(self._original_texture)  # what each link shows now
         self._seg_lut = np.full(len(self._pb_link_to_ours) + 1, BACKGROUND, dtype=np.int16)
         for pb_link, ours in self._pb_link_to_ours.items():
             self._seg_lut[pb_link + 1] = ours
-        self.table = self._make_prop("box", (2.0, 2.0, 0.005))
         self.props: list[_Prop] = []
         shapes = ["box", "sphere", "cylinder"]
         for k in range(num_props):
@@ -132,7 +136,7 @@ class SyntheticRenderer:
         return _Prop(body, shape)
 
     def hide_all_props(self) -> None:
-        for prop in [self.table, *self.props, *self.tool_parts]:
+        for prop in [*self.props, *self.tool_parts]:
             self.place_prop(prop, None)
         self._tool_seg.clear()
 
@@ -185,18 +189,13 @@ class SyntheticRenderer:
             kwargs["rgbaColor"] = [1, 1, 1, 0]
         elif rgba is not None:
             kwargs["rgbaColor"] = list(rgba)
-        if texture is not None and not hidden:
-            kwargs["textureUniqueId"] = self._texture(texture)
-        elif not hidden:
-            kwargs["textureUniqueId"] = self._original_texture.get(pb_link, self._white)
+        if not hidden:
+            tex = self._texture(texture) if texture is not None else self._original_texture.get(pb_link, self._white)
+            if self._applied_texture.get(pb_link) != tex:  # binding copies the texels: skip repeats
+                kwargs["textureUniqueId"] = tex
+                self._applied_texture[pb_link] = tex
         if kwargs:
             pb.changeVisualShape(self.body, pb_link, physicsClientId=self.client, **kwargs)
-
-    def reset_appearance(self) -> None:
-        """Restore white modulation and each link's own texture."""
-        for pb_link in self._pb_link_to_ours:
-            tex = self._original_texture.get(pb_link, -1)
-            pb.changeVisualShape(self.body, pb_link, rgbaColor=[1, 1, 1, 1], textureUniqueId=tex, physicsClientId=self.client)
 
     # ------------------------------------------------------------------ render
     def set_joints(self, q: np.ndarray, extra_joints: dict[str, float] | None = None) -> None:

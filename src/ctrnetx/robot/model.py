@@ -89,6 +89,12 @@ class Robot:
         self._origins = torch.tensor(np.stack([j.T_parent_joint for j in order]) if order else np.zeros((0, 4, 4)))
         self._axes = torch.tensor(np.stack([j.axis for j in order]) if order else np.zeros((0, 3)))
         self._q_index = {n: i for i, n in enumerate(self.joint_names)}
+        self._joints_by_name = known
+        sources = [self._value_source(j) for j in order]
+        self._value_map = torch.tensor(np.stack([c for c, *_ in sources], 1) if order else np.zeros((self.num_joints, 0)))
+        self._value_consts = [(free, mult, off) for _, free, mult, off in sources]
+        self._is_revolute = torch.tensor([float(j.type in ("revolute", "continuous")) for j in order], dtype=torch.float64)
+        self._is_prismatic = torch.tensor([float(j.type == "prismatic") for j in order], dtype=torch.float64)
         self._built_sets: dict[str, KeypointSet] = {}
 
     # ------------------------------------------------------------------ joints
@@ -132,14 +138,29 @@ class Robot:
             raise InputError(f"joint values contain NaN or infinity (rows {rows[:5]}); fix the joint readings")
         return q
 
-    def _joint_value(self, joint, q: torch.Tensor, extra: dict[str, float]) -> torch.Tensor:
+    def _value_source(self, joint) -> tuple[np.ndarray, str | None, float, float]:
+        """How a joint's value is made: `coeffs (J,)` on the actuated joints, or the name of a
+        non-actuated source joint, times a multiplier plus an offset (mimic chains unrolled)."""
+        coeffs = np.zeros(self.num_joints)
         if joint.name in self._q_index:
-            return q[:, self._q_index[joint.name]]
+            coeffs[self._q_index[joint.name]] = 1.0
+            return coeffs, None, 1.0, 0.0
         if joint.mimic is not None:
-            src = next(j for j in self.urdf.joints if j.name == joint.mimic)
-            return joint.mimic_multiplier * self._joint_value(src, q, extra) + joint.mimic_offset
-        value = extra.get(joint.name, self.default_joint_values.get(joint.name, 0.0))
-        return torch.full((q.shape[0],), float(value), dtype=q.dtype, device=q.device)
+            src = self._joints_by_name[joint.mimic]
+            c, free, mult, off = self._value_source(src)
+            m = joint.mimic_multiplier
+            return m * c, free, m * mult, m * off + joint.mimic_offset
+        return coeffs, joint.name, 1.0, 0.0
+
+    def _joint_values(self, q: torch.Tensor, extra: dict[str, float]) -> torch.Tensor:
+        """Values `(B, N)` of every joint in tree order: actuated from `q (B, J)`, mimic joints from
+        their source, others from `extra`, else the spec's default, else 0."""
+        const = [
+            off + (mult * float(extra.get(free, self.default_joint_values.get(free, 0.0))) if free is not None else 0.0)
+            for free, mult, off in self._value_consts
+        ]
+        values = q @ self._value_map.to(dtype=q.dtype, device=q.device)
+        return values + torch.tensor(const, dtype=q.dtype, device=q.device)
 
     # ------------------------------------------------------------------ kinematics
     def forward_kinematics(self, q, extra_joints: dict[str, float] | None = None) -> torch.Tensor:
@@ -149,25 +170,21 @@ class Robot:
         (mimic joints follow their source). Differentiable with respect to `q`.
         """
         q = self.check_joints(q)
-        extra = extra_joints or {}
         B, dtype, device = q.shape[0], q.dtype, q.device
-        origins = self._origins.to(dtype=dtype, device=device)
-        axes = self._axes.to(dtype=dtype, device=device)
         eye = torch.eye(4, dtype=dtype, device=device).expand(B, 4, 4)
+        if not self._joint_order:
+            return eye.unsqueeze(1)
+        values = self._joint_values(q, extra_joints or {})  # (B, N)
+        axes = self._axes.to(dtype=dtype, device=device)
+        revolute = self._is_revolute.to(dtype=dtype, device=device)
+        prismatic = self._is_prismatic.to(dtype=dtype, device=device)
+        # all joint motions at once: rotation about the axis (revolute) or a shift along it (prismatic)
+        R = axis_angle_to_matrix(axes * (values * revolute).unsqueeze(-1))
+        motion = make_transform(R, axes * (values * prismatic).unsqueeze(-1))
+        T_parent_child = self._origins.to(dtype=dtype, device=device) @ motion  # (B, N, 4, 4)
         T = [eye]
-        for i, joint in enumerate(self._joint_order):
-            T_parent = T[self._parent_index[i + 1]]
-            T_joint = T_parent @ origins[i]
-            if joint.type in ("revolute", "continuous"):
-                angle = self._joint_value(joint, q, extra)
-                R = axis_angle_to_matrix(axes[i] * angle.unsqueeze(-1))
-                motion = make_transform(R, torch.zeros(B, 3, dtype=dtype, device=device))
-                T_joint = T_joint @ motion
-            elif joint.type == "prismatic":
-                d = self._joint_value(joint, q, extra)
-                motion = make_transform(torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3), axes[i] * d.unsqueeze(-1))
-                T_joint = T_joint @ motion
-            T.append(T_joint)
+        for i in range(len(self._joint_order)):
+            T.append(T[self._parent_index[i + 1]] @ T_parent_child[:, i])
         T_root_link = torch.stack(T, 1)
         base = self._link_index[self.base_link]
         if base == 0:
