@@ -55,13 +55,13 @@ def hit_table(table: Table, intr: Intrinsics, T_cam_base: np.ndarray) -> tuple[n
     def ray(i: int) -> np.ndarray:  # base-frame component i of each pixel's ray (camera z = 1)
         return y[:, None] * R[1, i] + (x[None, :] * R[0, i] + R[2, i])
 
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the plane give inf / nan: not hits
         depth = (np.float32(table.height_m) - eye[2]) / ray(2)
-    c, s = np.float32(np.cos(table.yaw_rad)), np.float32(np.sin(table.yaw_rad))
-    px = eye[0] - np.float32(table.centre_xy[0]) + depth * ray(0)
-    py = eye[1] - np.float32(table.centre_xy[1]) + depth * ray(1)
-    half = np.float32(table.half_size_m)
-    mask = (depth > 0) & (np.abs(c * px + s * py) < half) & (np.abs(c * py - s * px) < half)
+        c, s = np.float32(np.cos(table.yaw_rad)), np.float32(np.sin(table.yaw_rad))
+        px = eye[0] - np.float32(table.centre_xy[0]) + depth * ray(0)
+        py = eye[1] - np.float32(table.centre_xy[1]) + depth * ray(1)
+        half = np.float32(table.half_size_m)
+        mask = (depth > 0) & (np.abs(c * px + s * py) < half) & (np.abs(c * py - s * px) < half)
     return mask, np.where(mask, depth, np.float32(np.inf))
 
 

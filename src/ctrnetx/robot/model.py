@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ctrnetx.errors import InputError
-from ctrnetx.geometry.se3 import axis_angle_to_matrix, inverse, make_transform
+from ctrnetx.geometry.se3 import inverse, skew
 from ctrnetx.robot.urdf import URDFModel, VisualMesh
 
 
@@ -30,6 +30,19 @@ class KeypointSet:
 
     def __len__(self) -> int:
         return len(self.names)
+
+
+def _motion_generators(axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per joint `(N, 4, 4)`: `K` (cross-product matrix of the unit axis), `K @ K`, and `P` (the axis
+    as a translation), so that a joint moved by angle `a` or shift `d` is `I + sin(a) K +
+    (1 - cos(a)) K K + d P`."""
+    n = len(axes)
+    unit = axes / axes.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    K = torch.zeros(n, 4, 4, dtype=axes.dtype)
+    K[:, :3, :3] = skew(unit)
+    P = torch.zeros(n, 4, 4, dtype=axes.dtype)
+    P[:, :3, 3] = unit
+    return K, K @ K, P
 
 
 @dataclass
@@ -95,6 +108,7 @@ class Robot:
         self._value_consts = [(free, mult, off) for _, free, mult, off in sources]
         self._is_revolute = torch.tensor([float(j.type in ("revolute", "continuous")) for j in order], dtype=torch.float64)
         self._is_prismatic = torch.tensor([float(j.type == "prismatic") for j in order], dtype=torch.float64)
+        self._motion_generators = _motion_generators(self._axes)
         self._built_sets: dict[str, KeypointSet] = {}
 
     # ------------------------------------------------------------------ joints
@@ -175,12 +189,11 @@ class Robot:
         if not self._joint_order:
             return eye.unsqueeze(1)
         values = self._joint_values(q, extra_joints or {})  # (B, N)
-        axes = self._axes.to(dtype=dtype, device=device)
-        revolute = self._is_revolute.to(dtype=dtype, device=device)
-        prismatic = self._is_prismatic.to(dtype=dtype, device=device)
-        # all joint motions at once: rotation about the axis (revolute) or a shift along it (prismatic)
-        R = axis_angle_to_matrix(axes * (values * revolute).unsqueeze(-1))
-        motion = make_transform(R, axes * (values * prismatic).unsqueeze(-1))
+        angle = (values * self._is_revolute.to(dtype=dtype, device=device)).unsqueeze(-1).unsqueeze(-1)
+        shift = (values * self._is_prismatic.to(dtype=dtype, device=device)).unsqueeze(-1).unsqueeze(-1)
+        # all joint motions at once: Rodrigues about the unit axis (revolute), a shift along it (prismatic)
+        K, K2, P = (g.to(dtype=dtype, device=device) for g in self._motion_generators)
+        motion = torch.eye(4, dtype=dtype, device=device) + torch.sin(angle) * K + (1 - torch.cos(angle)) * K2 + shift * P
         T_parent_child = self._origins.to(dtype=dtype, device=device) @ motion  # (B, N, 4, 4)
         T = [eye]
         for i in range(len(self._joint_order)):
