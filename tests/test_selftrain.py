@@ -72,3 +72,30 @@ def test_step_with_the_robot_outside_the_view_is_skipped(full_episode, panda):
     loss, record, T_new = selftrain_step(model, panda, RobotMeshes(panda, SilhouetteSettings()), state, np.arange(6), SelfTrainConfig(episodes=[full_episode], out="unused"))
     assert record.get("skipped")
     assert torch.equal(T_new, state.T)
+
+
+def test_pseudo_label_loss_is_zero_at_the_labelled_pose_and_counts_only_masked_keypoints(full_episode, panda):
+    from ctrnetx.codecs.heatmap import HeatmapCodec
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.train.selftrain import pseudo_label_loss
+
+    ep = load_episode(full_episode, panda.joint_names)
+    with open(os.path.join(full_episode, "ground_truth.json")) as f:
+        T = torch.tensor(json.load(f)["T_cam_base"], dtype=torch.float64)
+    intr, size, codec = ep.intrinsics, (160, 120), HeatmapCodec(4, 8.0)
+    kp3d = panda.keypoints(torch.tensor(ep.joints[:2]), "ctrnetx")
+    p = kp3d @ T[:3, :3].T + T[:3, 3]
+    uv = torch.stack([intr.fx * p[..., 0] / p[..., 2] + intr.cx, intr.fy * p[..., 1] / p[..., 2] + intr.cy], -1)
+    uv_in = (uv + 0.5) * (size[0] / intr.width) - 0.5
+    heatmaps = codec.encode(uv_in.float(), torch.ones(uv.shape[:2], dtype=torch.bool), (40, 30))
+    everywhere = np.ones((2, 60, 80), np.float32)
+    loss, n = pseudo_label_loss(heatmaps, codec, kp3d, T, intr, size, everywhere)
+    assert n == 2 * kp3d.shape[1] and loss.item() < 1e-8  # every keypoint of this full view is in the image
+    moved = T.clone()
+    moved[0, 3] += 0.05
+    assert pseudo_label_loss(heatmaps, codec, kp3d, moved, intr, size, everywhere)[0].item() > 1e-3
+    nowhere = np.zeros((2, 60, 80), np.float32)
+    assert pseudo_label_loss(heatmaps, codec, kp3d, moved, intr, size, nowhere)[1] == 0
+    # unlabelled keypoints are held to the teacher's heatmaps: no loss while they agree, some when not
+    assert pseudo_label_loss(heatmaps, codec, kp3d, moved, intr, size, nowhere, teacher_heatmaps=heatmaps)[0].item() < 1e-12
+    assert pseudo_label_loss(heatmaps, codec, kp3d, moved, intr, size, nowhere, teacher_heatmaps=torch.zeros_like(heatmaps))[0].item() > 1e-4

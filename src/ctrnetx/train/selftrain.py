@@ -6,15 +6,23 @@ confident keypoints of visible parts into one differentiable weighted Gauss-Newt
 (`geometry.pnp_torch`) started from the episode's current estimate, renders the robot's silhouette
 at that pose in every frame (`render.silhouette`) and compares it with the robot mask predicted by
 the frozen starting model. The tool is left out of the silhouette and mask pixels near the flange
-are not penalised, since the mounted gripper is rarely the one in the URDF. The loss flows back through the PnP into the keypoints. A step is
-weighted by `exp(-reprojection error / scale)`, so frames whose keypoints disagree with any single
-pose teach little. The episode estimates follow the detached PnP results.
+are not penalised, since the mounted gripper is rarely the one in the URDF. The loss flows back
+through the PnP into the keypoints. A step is weighted by `exp(-reprojection error / scale)`, so
+frames whose keypoints disagree with any single pose teach little. The episode estimates follow
+the detached PnP results.
+
+Pseudo-labels (an option, `pseudo_label_weight > 0` with `refine_first`): before training, each
+episode's first estimate is refined against the teacher's masks by render and compare
+(`pipeline.refine`), and every step adds a heatmap loss towards the keypoints projected at that
+refined pose, for keypoints that land inside the teacher's mask; the other keypoints are held to the teacher's heatmaps, so they do not
+drift. Episodes whose refined silhouette agrees poorly with the masks (`min_refined_iou`) give no
+pseudo-labels. `anchor_weight > 0` holds the part and mask heads to the teacher's outputs.
 
 No ground truth is read, no checkpoint is chosen by a score: the run's result is its last model.
 Report accuracy on other episodes than the ones trained on (the run records which they were).
 
 Run folder: `config.json`, `checkpoint.pt` (resume), `model.safetensors` (latest weights, with
-the episode list in its metadata) and `metrics.jsonl`.
+the episode list in its metadata), `metrics.jsonl` and, with `refine_first`, `refine.json`.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
@@ -38,6 +47,7 @@ from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model, save_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection
 from ctrnetx.pipeline.detect import network_input_size, prepare
+from ctrnetx.pipeline.refine import refine_pose
 from ctrnetx.pipeline.visibility import decide
 from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, arm_links, render_silhouette, silhouette_loss, tool_zone
 from ctrnetx.robot.spec import load_robot
@@ -58,6 +68,14 @@ class SelfTrainConfig:
     checkpoint_every: int = 25
     seed: int = 0
     ignore_tool: bool = True  # render without the tool, no penalty near the flange (chosen on validation episodes)
+    # pseudo-labels and anchors (see the module doc) are off by default: on the shifted-domain test
+    # they were worse than the starting model (README), like the silhouette loss alone
+    refine_first: bool = False  # refine each episode's first estimate against the teacher's masks (render and compare)
+    pseudo_label_weight: float = 0.0  # heatmap loss towards keypoints projected at the refined pose; 0 = silhouette only
+    heatmap_weight: float = 100.0  # scale of that heatmap loss, as in supervised training
+    train_backbone: bool = True  # False: only the decoder and heads learn (less to forget)
+    anchor_weight: float = 0.0  # hold the part and mask heads to the teacher's outputs (BCE); 0 = free
+    min_refined_iou: float = 0.3  # pseudo-labels only from episodes whose refined silhouette agrees this well with the masks
 
 
 @dataclass
@@ -65,6 +83,8 @@ class _EpisodeState:
     episode: Episode
     T: torch.Tensor  # (4, 4) float64, current estimate
     teacher_masks: np.ndarray  # (T, h, w) in [0, 1], from the starting model
+    T_pseudo: torch.Tensor | None = None  # (4, 4) float64, refined first estimate: the pseudo-label pose
+    refine_record: dict | None = None  # frames, soft IoU before / after, seconds
 
 
 def _load_episodes(paths: list[str], robot_ref: str) -> list[Episode]:
@@ -77,8 +97,10 @@ def _load_episodes(paths: list[str], robot_ref: str) -> list[Episode]:
     return eps
 
 
-def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress: bool) -> list[_EpisodeState | None]:
-    """First estimate and predicted masks per episode, from the starting model."""
+def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress: bool, refine: bool = False, min_iou: float = 0.0) -> list[_EpisodeState | None]:
+    """First estimate and predicted masks per episode, from the starting model; with `refine`,
+    the estimate is refined against those masks and kept as the pseudo-label pose when the
+    refinement raised the silhouette agreement to at least `min_iou` (soft IoU)."""
     states: list[_EpisodeState | None] = []
     cfg = CalibrationConfig(bootstrap=0, reselect=True)
     for ep in tqdm(episodes, desc="first estimates", unit="episode", disable=None if progress else True):
@@ -88,17 +110,66 @@ def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress
             tqdm.write(f"skipping {ep.root}: no first estimate ({cal.summary.get('reason', 'too few keypoints')})")
             states.append(None)
             continue
-        states.append(_EpisodeState(ep, torch.tensor(cal.T_cam_base, dtype=torch.float64), det.mask_prob))
+        state = _EpisodeState(ep, torch.tensor(cal.T_cam_base, dtype=torch.float64), det.mask_prob)
+        if refine:
+            T_ref, rec = refine_pose(robot, cal.T_cam_base, ep.joints, det.mask_prob, ep.intrinsics)
+            state.refine_record = rec
+            if rec.get("frames") and rec["soft_iou_after"] > rec["soft_iou_before"] and rec["soft_iou_after"] >= min_iou:
+                state.T = state.T_pseudo = torch.tensor(T_ref, dtype=torch.float64)
+        states.append(state)
     return states
 
 
-def selftrain_step(model: KeypointNet, robot, meshes: RobotMeshes, state: _EpisodeState, frames: np.ndarray, cfg: SelfTrainConfig) -> tuple[torch.Tensor, dict, torch.Tensor]:
-    """Loss of one step on `frames` (indices) of one episode; returns (loss, record, new pose)."""
+def pseudo_label_loss(
+    heatmaps: torch.Tensor, codec: HeatmapCodec, kp3d: torch.Tensor, T: torch.Tensor, intr, size: tuple[int, int], masks: np.ndarray, teacher_heatmaps: torch.Tensor | None = None
+) -> tuple[torch.Tensor, int]:
+    """Heatmap MSE `(,)` towards keypoints `kp3d (F, K, 3)` projected at pose `T (4, 4)`.
+
+    A keypoint is labelled where it lands inside the image and inside the teacher's robot mask
+    (`masks (F, h, w)`, any uniform scale, grown by 2 mask pixels): elsewhere it is hidden or the
+    pose is off there. The other keypoints are pulled towards `teacher_heatmaps` (the starting
+    model's, same shape as `heatmaps`), so that they do not drift; without it they are left out.
+    `size` is the network input (w, h). Returns the loss and the number of keypoints labelled.
+    """
+    p = kp3d @ T[:3, :3].T + T[:3, 3]
+    z = p[..., 2]
+    uv = torch.stack([intr.fx * p[..., 0] / z.clamp_min(1e-6) + intr.cx, intr.fy * p[..., 1] / z.clamp_min(1e-6) + intr.cy], -1)
+    h, w = masks.shape[1:]
+    valid = (z > 1e-3) & (uv[..., 0] > -0.5) & (uv[..., 0] < intr.width - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < intr.height - 0.5)
+    mu = ((uv[..., 0] + 0.5) * w / intr.width - 0.5).round().long().clamp(0, w - 1)
+    mv = ((uv[..., 1] + 0.5) * h / intr.height - 0.5).round().long().clamp(0, h - 1)
+    frame = torch.arange(len(kp3d))[:, None].expand_as(mu)
+    grown = torch.nn.functional.max_pool2d(torch.from_numpy(masks).float()[:, None], 5, stride=1, padding=2)[:, 0]
+    valid &= grown[frame, mv, mu] > 0.5
+    sx, sy = size[0] / intr.width, size[1] / intr.height
+    uv_in = torch.stack([(uv[..., 0] + 0.5) * sx - 0.5, (uv[..., 1] + 0.5) * sy - 0.5], -1).float()
+    hm = heatmaps.float()
+    target = codec.encode(uv_in, valid, (hm.shape[-1], hm.shape[-2]))
+    per_kp = ((hm - target) ** 2).mean((-2, -1))
+    n = int(valid.sum())
+    if teacher_heatmaps is None:
+        return (per_kp * valid).sum() / max(n, 1), n
+    keep = ((hm - teacher_heatmaps.float()) ** 2).mean((-2, -1))
+    return torch.where(valid, per_kp, keep).mean(), n
+
+
+def selftrain_step(
+    model: KeypointNet, robot, meshes: RobotMeshes, state: _EpisodeState, frames: np.ndarray, cfg: SelfTrainConfig, teacher: KeypointNet | None = None
+) -> tuple[torch.Tensor, dict, torch.Tensor]:
+    """Loss of one step on `frames` (indices) of one episode; returns (loss, record, new pose).
+
+    `teacher` (the frozen starting model) anchors the keypoints that get no pseudo-label and the
+    part and mask heads, which nothing else here trains."""
     ep = state.episode
     intr = ep.intrinsics
     size = network_input_size(model, intr.width, intr.height)
     images = [read_image(ep.image_path(int(i))) for i in frames]
-    out = model(prepare(images, size))
+    x = prepare(images, size)
+    out = model(x)
+    t_out = None
+    if teacher is not None and (cfg.anchor_weight > 0 or (cfg.pseudo_label_weight > 0 and state.T_pseudo is not None)):
+        with torch.no_grad():
+            t_out = teacher(x)
     codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     uv_in, conf = codec.decode_differentiable(out.heatmaps)
     sx, sy = size[0] / intr.width, size[1] / intr.height
@@ -132,7 +203,17 @@ def selftrain_step(model: KeypointNet, robot, meshes: RobotMeshes, state: _Episo
     inter = (sil * target).sum()
     iou = float((inter / (sil + target - sil * target).sum().clamp_min(1e-9)).item())
     record = {"keypoints": n_used, "reprojection_px": round(err_px, 3), "weight": round(weight, 4), "mask_loss": float(mask_loss.item()), "soft_iou": round(iou, 4)}
-    return weight * mask_loss, record, T[0].detach()
+    loss = weight * mask_loss
+    if cfg.pseudo_label_weight > 0 and state.T_pseudo is not None:
+        l_pseudo, n_pseudo = pseudo_label_loss(out.heatmaps, codec, kp3d, state.T_pseudo, intr, size, state.teacher_masks[frames], None if t_out is None else t_out.heatmaps)
+        loss = loss + cfg.pseudo_label_weight * cfg.heatmap_weight * l_pseudo
+        record.update(pseudo_loss=float(l_pseudo.item()), pseudo_keypoints=n_pseudo)
+    if t_out is not None and cfg.anchor_weight > 0:
+        # the part and mask heads get no other signal here: keep them where the teacher has them
+        anchor = F.binary_cross_entropy_with_logits(out.part_logits, torch.sigmoid(t_out.part_logits)) + F.binary_cross_entropy_with_logits(out.mask_logits, torch.sigmoid(t_out.mask_logits))
+        loss = loss + cfg.anchor_weight * anchor
+        record["anchor_loss"] = float(anchor.item())
+    return loss, record, T[0].detach()
 
 
 def _truncate_metrics(path: str, step: int) -> None:
@@ -175,17 +256,23 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
         if {k: v for k, v in old.items() if k != "steps"} != {k: v for k, v in mine.items() if k != "steps"}:
             raise InputError(f"{cfg.out} holds a self-training run with other settings; use a new --out folder or the same options")
     write_json(cfg_path, mine)
-    states = _prepare_states(teacher, episodes, robot, progress)
+    resuming = os.path.exists(ckpt_path)
+    states = _prepare_states(teacher, episodes, robot, progress, refine=cfg.refine_first and not resuming, min_iou=cfg.min_refined_iou)
     usable = [i for i, s in enumerate(states) if s is not None]
     if not usable:
         raise InputError("no episode has a first estimate to start from; self-training needs the starting model to find the robot")
     meshes = RobotMeshes(robot, SilhouetteSettings(), links=arm_links(robot) if cfg.ignore_tool else None)
+    if refining := [{"episode": s.episode.root, **s.refine_record, "pseudo_labels": s.T_pseudo is not None} for s in states if s is not None and s.refine_record]:
+        write_json(os.path.join(cfg.out, "refine.json"), refining)
     _freeze_batchnorm(model)
     model.eval()
+    if not cfg.train_backbone:
+        for p in model.backbone.parameters():
+            p.requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     step = 0
-    if os.path.exists(ckpt_path):
+    if resuming:
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -193,6 +280,9 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
         for i, T in ck["poses"].items():
             if states[int(i)] is not None:
                 states[int(i)].T = T
+        for i, T in ck.get("pseudo_poses", {}).items():  # refinement is not redone on resume
+            if states[int(i)] is not None:
+                states[int(i)].T_pseudo = T
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
     _truncate_metrics(metrics_path, step)  # steps after the checkpoint are redone
     bar = tqdm(total=cfg.steps, initial=step, desc="self-train", unit="step", disable=None if progress else True)
@@ -204,7 +294,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
         state = states[usable[int(rng.integers(len(usable)))]]
         n = len(state.episode)
         frames = np.sort(rng.choice(n, size=min(cfg.frames_per_step, n), replace=False))
-        loss, record, T_new = selftrain_step(model, robot, meshes, state, frames, cfg)
+        loss, record, T_new = selftrain_step(model, robot, meshes, state, frames, cfg, teacher)
         if not record.get("skipped"):
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -219,8 +309,9 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
             f.write(json.dumps(last) + "\n")
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             poses = {str(i): states[i].T for i in usable}
+            pseudo = {str(i): states[i].T_pseudo for i in usable if states[i].T_pseudo is not None}
             tmp = ckpt_path + ".tmp"
-            torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "poses": poses}, tmp)
+            torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "poses": poses, "pseudo_poses": pseudo}, tmp)
             os.replace(tmp, ckpt_path)
             save_model(model, os.path.join(cfg.out, "model.safetensors"), {**meta, "step": step})
     bar.close()
