@@ -220,9 +220,17 @@ class SampleMaker:
         if rng.random() < cl.p_table:
             centre = (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.3, 0.3)))
             height = float(rng.uniform(*cl.table_height_m))
-            tex = self.texture_images[int(rng.integers(len(self.textures)))] if rng.random() < 0.6 else None
+            tex = self.texture_images[int(rng.integers(len(self.texture_images)))] if rng.random() < 0.6 else None
             colour = tuple(float(c) for c in random_color(rng))
-            scene.table = Table(height, centre, 1.0, float(rng.uniform(0, np.pi / 2)), colour, tex, float(rng.uniform(*cl.table_tile_m)), float(rng.uniform(4, 64)))
+            scene.table = Table(
+                height_m=height,
+                centre_xy=centre,
+                yaw_rad=float(rng.uniform(0, np.pi / 2)),
+                colour=colour,
+                texture=tex,
+                tile_m=float(rng.uniform(*cl.table_tile_m)),
+                shininess=float(rng.uniform(4, 64)),
+            )
         T_base_cam = np.linalg.inv(scene.T_cam_base)
         eye = T_base_cam[:3, 3]
         n = int(rng.integers(cl.num_distractors[0], cl.num_distractors[1] + 1))
