@@ -103,3 +103,36 @@ def test_tool_zone_covers_the_flange_and_the_loss_ignores_extra_mask_there(panda
     sil[zone] = 1.0
     target[:] = 0.0  # silhouette where the mask has nothing: penalised everywhere
     assert silhouette_loss(sil, target, zone).item() > 0
+
+
+def _grid_square(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A square 0.3 m wide at 1 m depth cut into 2 n^2 triangles (shared vertices)."""
+    g = torch.linspace(-0.15, 0.15, n + 1, dtype=torch.float64)
+    yy, xx = torch.meshgrid(g, g, indexing="ij")
+    v = torch.stack([xx.ravel(), yy.ravel(), torch.ones((n + 1) ** 2, dtype=torch.float64)], -1)[None]
+    idx = torch.arange((n + 1) ** 2).view(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    faces = torch.cat([torch.stack([a, b, c], -1), torch.stack([a, c, d], -1)])
+    return v, faces
+
+
+def test_small_triangles_give_the_same_mask_as_large_ones():
+    # the mask is a property of the shape, not of its tessellation: a square of 2 triangles and the
+    # same square of 800 (each about 1 px) render alike, and its interior is fully covered
+    K = torch.tensor([[60.0, 0, 23.5], [0, 60.0, 23.5], [0, 0, 1]], dtype=torch.float64)
+    v2, f2 = _grid_square(1)
+    v800, f800 = _grid_square(20)
+    coarse = soft_silhouette(v2, f2, K, 48, 48)
+    fine = soft_silhouette(v800, f800, K, 48, 48)
+    assert (coarse - fine).abs().max().item() < 1e-6
+    assert fine[0, 19:29, 19:29].min().item() == 1.0  # over 5 tau from the outline
+
+
+def test_robot_interior_is_covered(panda, meshes):
+    # pixels over 5 tau (3.5 px) inside the outline read 1, however small the triangles
+    intr = Intrinsics(150.0, 150.0, 79.5, 59.5, 160, 120)
+    sil = render_silhouette(panda, meshes, torch.tensor(Q), torch.tensor(T_CAM_BASE), intr.K_tensor(torch.float64), 120, 160)[0]
+    off = (sil <= 0.5).float()[None, None]
+    deep = torch.nn.functional.max_pool2d(off, 9, stride=1, padding=4)[0, 0] == 0  # 4 px from any pixel off the robot
+    assert deep.sum() > 100
+    assert sil[deep].min().item() > 0.99
