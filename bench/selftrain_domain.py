@@ -31,6 +31,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--train", required=True)
     ap.add_argument("--test", required=True)
+    ap.add_argument("--val", default=None, help="episodes scored too, for choosing settings (report --test)")
     ap.add_argument("--run", required=True)
     ap.add_argument("--init", default=None)
     ap.add_argument("--steps", type=int, default=200)
@@ -40,9 +41,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     train_eps, test_eps = find_episodes(args.train), find_episodes(args.test)
-    overlap = {os.path.abspath(p) for p in train_eps} & {os.path.abspath(p) for p in test_eps}
+    val_eps = find_episodes(args.val) if args.val else []
+    overlap = {os.path.abspath(p) for p in train_eps} & {os.path.abspath(p) for p in test_eps + val_eps}
     if overlap:
-        raise SystemExit(f"test episodes overlap the training episodes: {sorted(overlap)[:3]}")
+        raise SystemExit(f"test / validation episodes overlap the training episodes: {sorted(overlap)[:3]}")
     t0 = time.time()
     w = args.pseudo_label_weight
     r = selftrain(SelfTrainConfig(episodes=train_eps, out=args.run, init=args.init, steps=args.steps, lr=args.lr, refine_first=w > 0, pseudo_label_weight=w, anchor_weight=1.0 if w > 0 else 0.0, train_backbone=not args.heads_only))
@@ -51,6 +53,9 @@ def main() -> None:
     assert not trained_on & {os.path.abspath(p) for p in test_eps}
     before = evaluate(args.test, os.path.join(args.run, "eval_before"), ["batch"], args.init, progress=False)
     after = evaluate(args.test, os.path.join(args.run, "eval_after"), ["batch"], r["model"], progress=False)
+    if args.val:
+        val_before = evaluate(args.val, os.path.join(args.run, "val_before"), ["batch"], args.init, progress=False)
+        val_after = evaluate(args.val, os.path.join(args.run, "val_after"), ["batch"], r["model"], progress=False)
     with open(os.path.join(args.run, "metrics.jsonl")) as f:
         steps = [json.loads(line) for line in f]
     used = [s for s in steps if not s.get("skipped")]
@@ -62,6 +67,10 @@ def main() -> None:
     print(f"{'model':>22} {'AUC':>7} {'mean ADD mm':>10} {'median ADD mm':>12} {'success':>9}")
     print(_row("before (starting model)", before))
     print(_row("after self-training", after))
+    if args.val:
+        print(f"validation episodes: {len(val_eps)}")
+        print(_row("before (starting model)", val_before))
+        print(_row("after self-training", val_after))
 
 
 if __name__ == "__main__":

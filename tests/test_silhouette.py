@@ -136,3 +136,27 @@ def test_robot_interior_is_covered(panda, meshes):
     deep = torch.nn.functional.max_pool2d(off, 9, stride=1, padding=4)[0, 0] == 0  # 4 px from any pixel off the robot
     assert deep.sum() > 100
     assert sil[deep].min().item() > 0.99
+
+
+def test_refinement_recovers_a_pose_from_masks_and_the_keypoint_term_holds_a_pose(panda, meshes):
+    from ctrnetx.pipeline.refine import RefineConfig, keypoint_term, refine_pose
+
+    intr = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)  # masks at a quarter of the image
+    q = np.repeat(Q, 3, 0) + np.array([[0.0], [0.3], [-0.3]])
+    with torch.no_grad():
+        masks = render_silhouette(panda, meshes, torch.tensor(q), torch.tensor(T_CAM_BASE), torch.tensor(intr.resized(80, 60).K), 60, 80).numpy()
+    D = make_transform(axis_angle_to_matrix(torch.tensor([0.02, -0.03, 0.02], dtype=torch.float64)), torch.tensor([0.04, -0.03, 0.05], dtype=torch.float64)).numpy()
+    T0 = D @ T_CAM_BASE
+    T, rec = refine_pose(panda, T0, q, masks, intr, RefineConfig(iterations=60), meshes)
+    err0 = np.linalg.norm(T0[:3, 3] - T_CAM_BASE[:3, 3])
+    assert np.linalg.norm(T[:3, 3] - T_CAM_BASE[:3, 3]) < 0.5 * err0
+    assert rec["soft_iou_after"] > rec["soft_iou_before"]
+    # the keypoint term is zero where the detections agree with the pose and grows away from it
+    kp3d = panda.keypoints(torch.tensor(q), "dream").reshape(-1, 3).float()
+    Tt = torch.tensor(T_CAM_BASE, dtype=torch.float32)
+    p = kp3d @ Tt[:3, :3].T + Tt[:3, 3]
+    K = torch.tensor(intr.K, dtype=torch.float32)
+    uv = torch.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], -1)
+    w = torch.ones(len(uv))
+    assert keypoint_term(Tt, kp3d, uv, w, K, 4.0).item() < 1e-6
+    assert keypoint_term(torch.tensor(T0, dtype=torch.float32), kp3d, uv, w, K, 4.0).item() > 1.0

@@ -193,7 +193,7 @@ def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: Calibrati
     if cfg.refine and cal.T_cam_base is not None:
         from ctrnetx.pipeline.refine import refine_pose
 
-        T, record = refine_pose(robot, cal.T_cam_base, episode.joints, det.mask_prob, episode.intrinsics)
+        T, record = refine_pose(robot, cal.T_cam_base, episode.joints, det.mask_prob, episode.intrinsics, keypoints=used_keypoints(cal, robot, kps.name, episode.joints, det))
         cal.summary["refine"] = {**record, "T_cam_base_before": cal.T_cam_base.tolist()}
         cal.T_cam_base = T
     return cal
@@ -287,6 +287,14 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["keypoint_set"] = kps.name
     summary["keypoint_names"] = list(kps.names)
     return Calibration(T_final, summary, frames)
+
+
+def used_keypoints(cal: Calibration, robot: Robot, keypoint_set: str, joints: np.ndarray, det: Detections) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The keypoints the estimate rests on: 3D in the base frame `(N, 3)`, detections `(N, 2)` px
+    and confidences `(N,)`."""
+    used = np.array([f["used"] for f in cal.frames], dtype=bool)  # (T, K)
+    kp3d = robot.keypoints(torch.as_tensor(joints, dtype=torch.float64), keypoint_set).numpy()
+    return kp3d[used], det.uv[used], det.confidence[used]
 
 
 def calibration_json(cal: Calibration, robot: Robot, model_path: str | None) -> dict:

@@ -3,7 +3,9 @@
 Starting from the PnP estimate, a left-multiplied SE(3) correction is optimised (Adam) so that the
 differentiable silhouettes of the robot, posed by FK for a few frames of the episode, match the
 keypoint network's predicted robot masks. `ignore_tool` leaves the tool out (see
-`render.silhouette.tool_zone`).
+`render.silhouette.tool_zone`). With `keypoint_weight > 0` and the PnP's keypoints, a robust
+reprojection term over all frames keeps the pose close to what the keypoints say, so that masks
+that are off in places do not drag a good estimate away.
 """
 
 from __future__ import annotations
@@ -29,16 +31,32 @@ class RefineConfig:
     # render without the tool and do not penalise mask pixels near the flange; measured worse than
     # rendering the URDF's hand, even on episodes with other tools (README), so off by default
     ignore_tool: bool = False
+    keypoint_weight: float = 0.0  # weight of the keypoint reprojection term (needs the keypoints)
+    keypoint_scale: float = 0.01  # Cauchy scale of that term, fraction of the image diagonal
 
 
 def soft_iou(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a * b).sum() / (a + b - a * b).sum().clamp_min(1e-9))
 
 
-def refine_pose(robot: Robot, T0: np.ndarray, joints: np.ndarray, masks: np.ndarray, intr: Intrinsics, cfg: RefineConfig | None = None, meshes: RobotMeshes | None = None) -> tuple[np.ndarray, dict]:
+def keypoint_term(T: torch.Tensor, kp3d: torch.Tensor, uv: torch.Tensor, w: torch.Tensor, K: torch.Tensor, scale_px: float) -> torch.Tensor:
+    """Weighted mean Cauchy loss `log(1 + (r / scale)^2)` of the reprojection errors `r` (px) of
+    keypoints `kp3d (N, 3)` (base frame) detected at `uv (N, 2)` with weights `w (N,)`, at pose `T`."""
+    p = kp3d @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2].clamp_min(1e-3)
+    proj = torch.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], -1)
+    r2 = ((proj - uv) ** 2).sum(-1) / scale_px**2
+    return (w * torch.log1p(r2)).sum() / w.sum().clamp_min(1e-9)
+
+
+def refine_pose(
+    robot: Robot, T0: np.ndarray, joints: np.ndarray, masks: np.ndarray, intr: Intrinsics, cfg: RefineConfig | None = None, meshes: RobotMeshes | None = None, keypoints: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, dict]:
     """Refine `T0 (4, 4)` against predicted masks `(T, h, w)` in [0, 1] of frames with `joints (T, J)`.
 
     `intr` are the intrinsics of the full image; masks may be smaller (any uniform scale).
+    `keypoints` = (3D keypoints `(N, 3)` in the base frame, detections `(N, 2)` in image px,
+    weights `(N,)`): the PnP's inliers, used when `cfg.keypoint_weight > 0`.
     Returns the refined pose and a record (frames used, soft IoU before / after, seconds).
     """
     cfg = cfg or RefineConfig()
@@ -54,6 +72,11 @@ def refine_pose(robot: Robot, T0: np.ndarray, joints: np.ndarray, masks: np.ndar
     q = torch.tensor(joints[pick], dtype=torch.float32)
     meshes = meshes or RobotMeshes(robot, SilhouetteSettings(), links=arm_links(robot) if cfg.ignore_tool else None)
     T0_t = torch.tensor(T0, dtype=torch.float32)
+    use_kp = cfg.keypoint_weight > 0 and keypoints is not None and len(keypoints[0]) > 0
+    if use_kp:
+        kp3d, kp_uv, kp_w = (torch.tensor(a, dtype=torch.float32) for a in keypoints)
+        K_full = torch.tensor(intr.K, dtype=torch.float32)
+        scale_px = cfg.keypoint_scale * float(np.hypot(intr.width, intr.height))
     delta = torch.zeros(6, requires_grad=True)
     opt = torch.optim.Adam([delta], lr=cfg.lr)
 
@@ -69,6 +92,8 @@ def refine_pose(robot: Robot, T0: np.ndarray, joints: np.ndarray, masks: np.ndar
         sil = render_silhouette(robot, meshes, q, T, K, h, w)
         zone = tool_zone(robot, q, T.detach(), K, h, w) if cfg.ignore_tool else None
         loss = silhouette_loss(sil, target, zone)
+        if use_kp:
+            loss = loss + cfg.keypoint_weight * keypoint_term(T, kp3d, kp_uv, kp_w, K_full, scale_px)
         if loss.item() < best_loss:
             best_loss, best = loss.item(), pose().detach().clone()
         opt.zero_grad()
