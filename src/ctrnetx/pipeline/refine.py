@@ -25,13 +25,13 @@ from ctrnetx.robot.model import Robot
 @dataclass
 class RefineConfig:
     frames: int = 8
-    iterations: int = 40
+    iterations: int = 100  # 40 left large errors half corrected (shifted-domain validation episodes, README)
     lr: float = 3e-3
     min_mask_px: int = 20  # frames whose predicted mask is smaller are skipped
     # render without the tool and do not penalise mask pixels near the flange; measured worse than
     # rendering the URDF's hand, even on episodes with other tools (README), so off by default
     ignore_tool: bool = False
-    keypoint_weight: float = 0.0  # weight of the keypoint reprojection term (needs the keypoints)
+    keypoint_weight: float = 0.002  # weight of the keypoint reprojection term (needs the keypoints); chosen on validation episodes
     keypoint_scale: float = 0.01  # Cauchy scale of that term, fraction of the image diagonal
 
 

@@ -45,7 +45,7 @@ from ctrnetx.errors import InputError
 from ctrnetx.geometry.pnp_torch import gauss_newton_pnp, reprojection_residuals
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model, save_model
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection, used_keypoints
 from ctrnetx.pipeline.detect import network_input_size, prepare
 from ctrnetx.pipeline.refine import refine_pose
 from ctrnetx.pipeline.visibility import decide
@@ -112,7 +112,7 @@ def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress
             continue
         state = _EpisodeState(ep, torch.tensor(cal.T_cam_base, dtype=torch.float64), det.mask_prob)
         if refine:
-            T_ref, rec = refine_pose(robot, cal.T_cam_base, ep.joints, det.mask_prob, ep.intrinsics)
+            T_ref, rec = refine_pose(robot, cal.T_cam_base, ep.joints, det.mask_prob, ep.intrinsics, keypoints=used_keypoints(cal, robot, model.cfg.keypoint_set, ep.joints, det))
             state.refine_record = rec
             if rec.get("frames") and rec["soft_iou_after"] > rec["soft_iou_before"] and rec["soft_iou_after"] >= min_iou:
                 state.T = state.T_pseudo = torch.tensor(T_ref, dtype=torch.float64)
