@@ -38,6 +38,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=5e-5)
     ap.add_argument("--pseudo-label-weight", type=float, default=0.0, help="> 0: pseudo-labels at refined poses, heads held to the start")
     ap.add_argument("--heads-only", action="store_true", help="freeze the backbone")
+    ap.add_argument("--episode-masks", action="store_true", help="self-train against the training episodes' own masks/ (an upper bound: masks as good as a segmentation tool's)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     train_eps, test_eps = find_episodes(args.train), find_episodes(args.test)
@@ -47,7 +48,7 @@ def main() -> None:
         raise SystemExit(f"test / validation episodes overlap the training episodes: {sorted(overlap)[:3]}")
     t0 = time.time()
     w = args.pseudo_label_weight
-    r = selftrain(SelfTrainConfig(episodes=train_eps, out=args.run, init=args.init, steps=args.steps, lr=args.lr, refine_first=w > 0, pseudo_label_weight=w, anchor_weight=1.0 if w > 0 else 0.0, train_backbone=not args.heads_only))
+    r = selftrain(SelfTrainConfig(episodes=train_eps, out=args.run, init=args.init, steps=args.steps, lr=args.lr, refine_first=w > 0, pseudo_label_weight=w, anchor_weight=1.0 if w > 0 else 0.0, train_backbone=not args.heads_only, mask_source="episode" if args.episode_masks else "model"))
     train_s = time.time() - t0
     trained_on = set(model_metadata(r["model"])["selftrain_episodes"])
     assert not trained_on & {os.path.abspath(p) for p in test_eps}

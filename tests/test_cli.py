@@ -159,3 +159,15 @@ def test_demo_runs_end_to_end_with_the_shipped_model(tmp_path):
         rec = json.load(f)
     assert len(rec["frames"]) == 6 and rec["T_cam_base"] is not None
     assert (tmp_path / "demo" / "calibration" / "overlay.mp4").exists()
+
+
+def test_calibrate_refine_records_the_refinement(good_episode, tmp_path):
+    out = tmp_path / "o"
+    r = run_cli("calibrate", good_episode, "--out", str(out), "--refine")
+    assert r.returncode == 0, r.stderr
+    assert "refinement: soft IoU" in r.stdout
+    with open(out / "calibration.json") as f:
+        rec = json.load(f)
+    ref = rec["refine"]
+    assert ref["frames"] == 3 and ref["soft_iou_after"] >= ref["soft_iou_before"]
+    assert rec["T_cam_base"] != ref["T_cam_base_before"]

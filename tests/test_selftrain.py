@@ -99,3 +99,27 @@ def test_pseudo_label_loss_is_zero_at_the_labelled_pose_and_counts_only_masked_k
     # unlabelled keypoints are held to the teacher's heatmaps: no loss while they agree, some when not
     assert pseudo_label_loss(heatmaps, codec, kp3d, moved, intr, size, nowhere, teacher_heatmaps=heatmaps)[0].item() < 1e-12
     assert pseudo_label_loss(heatmaps, codec, kp3d, moved, intr, size, nowhere, teacher_heatmaps=torch.zeros_like(heatmaps))[0].item() > 1e-4
+
+
+def test_episode_masks_are_read_at_the_mask_size_and_missing_ones_are_a_clear_error(full_episode, panda, tmp_path):
+    import shutil
+
+    import cv2
+
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.train.selftrain import episode_masks
+
+    ep = load_episode(full_episode, panda.joint_names)
+    m = episode_masks(ep, 60, 80)
+    raw = cv2.imread(ep.mask_path(2), cv2.IMREAD_UNCHANGED) > 0
+    assert m.shape == (6, 60, 80) and 0.0 <= m.min() and m.max() <= 1.0
+    assert abs(m[2].mean() - raw.mean()) < 0.01 and raw.mean() > 0.01  # area-averaged: same robot fraction
+    (state,) = _prepare_states(load_model(None), [ep], panda, progress=False, mask_source="episode")
+    assert np.array_equal(state.teacher_masks, m)
+    copy = str(tmp_path / "ep")
+    shutil.copytree(full_episode, copy)
+    os.remove(os.path.join(copy, "masks", os.path.basename(ep.mask_path(3))))
+    with pytest.raises(InputError, match="mask not found"):
+        episode_masks(load_episode(copy, panda.joint_names), 60, 80)
+    with pytest.raises(InputError, match="unknown mask source"):
+        selftrain(SelfTrainConfig(episodes=[full_episode], out=str(tmp_path / "r"), mask_source="sam"), progress=False)

@@ -205,6 +205,7 @@ def selftrain_cmd(
     frames_per_step: int = typer.Option(4, help="Frames of one episode per step."),
     lr: float = typer.Option(5e-5, help="Learning rate (Adam)."),
     pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="Weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only (default; the option measured no better, see README)."),
+    masks: str = typer.Option("model", help="Robot masks to match: 'model' (the starting model's predictions) or 'episode' (each episode's masks/<image stem>.png, e.g. from a segmentation tool)."),
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
     """Self-train the keypoint model on unlabelled episodes: keypoints -> differentiable PnP ->
@@ -215,7 +216,7 @@ def selftrain_cmd(
     episodes = [ep for d in data for ep in find_episodes(str(d))]
     cfg = SelfTrainConfig(
         episodes=episodes, out=str(out), init=str(init) if init else None, steps=steps, frames_per_step=frames_per_step, lr=lr, seed=seed,
-        refine_first=pseudo_label_weight > 0, pseudo_label_weight=pseudo_label_weight, anchor_weight=1.0 if pseudo_label_weight > 0 else 0.0,
+        refine_first=pseudo_label_weight > 0, pseudo_label_weight=pseudo_label_weight, anchor_weight=1.0 if pseudo_label_weight > 0 else 0.0, mask_source=masks,
     )
     r = selftrain(cfg)
     last = r["last"]

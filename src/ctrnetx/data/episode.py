@@ -44,6 +44,10 @@ class Episode:
     def __len__(self) -> int:
         return len(self.image_names)
 
+    def mask_path(self, i: int) -> str:
+        """`masks/<image stem>.png`: the robot's mask of frame `i` (non-zero = robot), when the episode has masks."""
+        return os.path.join(self.root, "masks", os.path.splitext(self.image_names[i])[0] + ".png")
+
 
 def robot_ref_of(root: str) -> str:
     """The robot an episode names in robot.json (default: panda)."""

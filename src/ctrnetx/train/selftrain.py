@@ -33,6 +33,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -40,7 +41,7 @@ from tqdm import tqdm
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
-from ctrnetx.data.io import read_image, write_json
+from ctrnetx.data.io import read_image, read_mask, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.geometry.pnp_torch import gauss_newton_pnp, reprojection_residuals
 from ctrnetx.models.keypoint_net import KeypointNet
@@ -76,6 +77,7 @@ class SelfTrainConfig:
     train_backbone: bool = True  # False: only the decoder and heads learn (less to forget)
     anchor_weight: float = 0.0  # hold the part and mask heads to the teacher's outputs (BCE); 0 = free
     min_refined_iou: float = 0.3  # pseudo-labels only from episodes whose refined silhouette agrees this well with the masks
+    mask_source: str = "model"  # "model": the starting model's predicted masks; "episode": each episode's masks/ folder (e.g. from a segmentation tool)
 
 
 @dataclass
@@ -97,10 +99,28 @@ def _load_episodes(paths: list[str], robot_ref: str) -> list[Episode]:
     return eps
 
 
-def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress: bool, refine: bool = False, min_iou: float = 0.0) -> list[_EpisodeState | None]:
-    """First estimate and predicted masks per episode, from the starting model; with `refine`,
-    the estimate is refined against those masks and kept as the pseudo-label pose when the
-    refinement raised the silhouette agreement to at least `min_iou` (soft IoU)."""
+MASK_SOURCES = ("model", "episode")
+
+
+def episode_masks(ep: Episode, height: int, width: int) -> np.ndarray:
+    """The episode's own robot masks (`masks/<image stem>.png`, non-zero = robot) as `(T, height,
+    width)` float32 in [0, 1] (area-averaged to that size)."""
+    out = np.zeros((len(ep), height, width), dtype=np.float32)
+    for i in range(len(ep)):
+        m = read_mask(ep.mask_path(i))
+        if m.ndim == 3:
+            m = m.max(-1)
+        if m.shape[:2] != (ep.intrinsics.height, ep.intrinsics.width):
+            raise InputError(f"mask {ep.mask_path(i)} is {m.shape[1]}x{m.shape[0]}, the images are {ep.intrinsics.width}x{ep.intrinsics.height}")
+        out[i] = cv2.resize((m > 0).astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
+    return out
+
+
+def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress: bool, refine: bool = False, min_iou: float = 0.0, mask_source: str = "model") -> list[_EpisodeState | None]:
+    """First estimate and masks per episode (the starting model's predictions, or the episode's
+    own with `mask_source="episode"`); with `refine`, the estimate is refined against those
+    masks and kept as the pseudo-label pose when the refinement raised the silhouette agreement
+    to at least `min_iou` (soft IoU)."""
     states: list[_EpisodeState | None] = []
     cfg = CalibrationConfig(bootstrap=0, reselect=True)
     for ep in tqdm(episodes, desc="first estimates", unit="episode", disable=None if progress else True):
@@ -110,9 +130,10 @@ def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress
             tqdm.write(f"skipping {ep.root}: no first estimate ({cal.summary.get('reason', 'too few keypoints')})")
             states.append(None)
             continue
-        state = _EpisodeState(ep, torch.tensor(cal.T_cam_base, dtype=torch.float64), det.mask_prob)
+        masks = det.mask_prob if mask_source == "model" else episode_masks(ep, *det.mask_prob.shape[1:])
+        state = _EpisodeState(ep, torch.tensor(cal.T_cam_base, dtype=torch.float64), masks)
         if refine:
-            T_ref, rec = refine_pose(robot, cal.T_cam_base, ep.joints, det.mask_prob, ep.intrinsics, keypoints=used_keypoints(cal, robot, model.cfg.keypoint_set, ep.joints, det))
+            T_ref, rec = refine_pose(robot, cal.T_cam_base, ep.joints, masks, ep.intrinsics, keypoints=used_keypoints(cal, robot, model.cfg.keypoint_set, ep.joints, det))
             state.refine_record = rec
             if rec.get("frames") and rec["soft_iou_after"] > rec["soft_iou_before"] and rec["soft_iou_after"] >= min_iou:
                 state.T = state.T_pseudo = torch.tensor(T_ref, dtype=torch.float64)
@@ -240,6 +261,8 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
     """Run (or resume) self-training; returns a summary."""
     if not cfg.episodes:
         raise InputError("no episodes to self-train on")
+    if cfg.mask_source not in MASK_SOURCES:
+        raise InputError(f"unknown mask source '{cfg.mask_source}': use one of {', '.join(MASK_SOURCES)}")
     torch.manual_seed(cfg.seed)
     model = load_model(cfg.init)
     teacher = copy.deepcopy(model).eval()
@@ -257,7 +280,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
             raise InputError(f"{cfg.out} holds a self-training run with other settings; use a new --out folder or the same options")
     write_json(cfg_path, mine)
     resuming = os.path.exists(ckpt_path)
-    states = _prepare_states(teacher, episodes, robot, progress, refine=cfg.refine_first and not resuming, min_iou=cfg.min_refined_iou)
+    states = _prepare_states(teacher, episodes, robot, progress, refine=cfg.refine_first and not resuming, min_iou=cfg.min_refined_iou, mask_source=cfg.mask_source)
     usable = [i for i, s in enumerate(states) if s is not None]
     if not usable:
         raise InputError("no episode has a first estimate to start from; self-training needs the starting model to find the robot")
