@@ -115,7 +115,7 @@ def test_episode_masks_are_read_at_the_mask_size_and_missing_ones_are_a_clear_er
     assert m.shape == (6, 60, 80) and 0.0 <= m.min() and m.max() <= 1.0
     assert abs(m[2].mean() - raw.mean()) < 0.01 and raw.mean() > 0.01  # area-averaged: same robot fraction
     (state,) = _prepare_states(load_model(None), [ep], panda, progress=False, mask_source="episode")
-    assert np.array_equal(state.teacher_masks, m)
+    assert np.array_equal(state.teacher_masks, episode_masks(ep, *state.teacher_masks.shape[1:]))  # at the network's mask size
     copy = str(tmp_path / "ep")
     shutil.copytree(full_episode, copy)
     os.remove(os.path.join(copy, "masks", os.path.basename(ep.mask_path(3))))

@@ -90,12 +90,13 @@ def calibrate_cmd(
     confidence: float = typer.Option(0.1, help="Minimum heatmap peak for a keypoint to be used."),
     overlays: int = typer.Option(12, help="Overlay PNGs to write (evenly spaced frames)."),
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
-    refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks."),
+    refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks (about 30 s per episode on 2 cores)."),
+    refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
-    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine)
+    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps)
     res = calibrate_episode(str(episode), str(out), str(model) if model else None, cfg, overlays=overlays, video=video)
     _print_calibration(res)
     typer.echo(f"wrote {out / 'calibration.json'}")

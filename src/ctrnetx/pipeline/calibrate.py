@@ -44,6 +44,7 @@ class CalibrationConfig:
     bootstrap: int = 30
     batch_size: int = 8
     refine: bool = False  # render-and-compare refinement against the predicted masks (slow)
+    refine_steps: int = 100  # its optimiser steps
 
 
 @dataclass
@@ -191,9 +192,9 @@ def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: Calibrati
         thresholds = [by_part.get(p, 0.0) for p in model.cfg.part_names]
     cal = calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds)
     if cfg.refine and cal.T_cam_base is not None:
-        from ctrnetx.pipeline.refine import refine_pose
+        from ctrnetx.pipeline.refine import RefineConfig, refine_pose
 
-        T, record = refine_pose(robot, cal.T_cam_base, episode.joints, det.mask_prob, episode.intrinsics, keypoints=used_keypoints(cal, robot, kps.name, episode.joints, det))
+        T, record = refine_pose(robot, cal.T_cam_base, episode.joints, det.mask_prob, episode.intrinsics, RefineConfig(iterations=cfg.refine_steps), keypoints=used_keypoints(cal, robot, kps.name, episode.joints, det))
         cal.summary["refine"] = {**record, "T_cam_base_before": cal.T_cam_base.tolist()}
         cal.T_cam_base = T
     return cal
