@@ -18,6 +18,9 @@ refined pose, for keypoints that land inside the teacher's mask; the other keypo
 drift. Episodes whose refined silhouette agrees poorly with the masks (`min_refined_iou`) give no
 pseudo-labels. `anchor_weight > 0` holds the part and mask heads to the teacher's outputs.
 
+`mask_source="episode"` compares with each episode's own `masks/` (from a segmentation tool the
+user trusts) instead of the starting model's masks.
+
 No ground truth is read, no checkpoint is chosen by a score: the run's result is its last model.
 Report accuracy on other episodes than the ones trained on (the run records which they were).
 
