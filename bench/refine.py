@@ -32,11 +32,12 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=RefineConfig.iterations)
     ap.add_argument("--frames", type=int, default=RefineConfig.frames)
     ap.add_argument("--keypoint-weight", type=float, default=RefineConfig.keypoint_weight)
+    ap.add_argument("--coarse-iterations", type=int, default=RefineConfig.coarse_iterations, help="steps at half the mask resolution first")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model = load_model(args.model).eval()
     robot = load_robot(model.cfg.robot)
-    rcfg = RefineConfig(ignore_tool=args.ignore_tool, iterations=args.iterations, frames=args.frames, keypoint_weight=args.keypoint_weight)
+    rcfg = RefineConfig(ignore_tool=args.ignore_tool, iterations=args.iterations, frames=args.frames, keypoint_weight=args.keypoint_weight, coarse_iterations=args.coarse_iterations)
     meshes = RobotMeshes(robot, SilhouetteSettings(), links=arm_links(robot) if rcfg.ignore_tool else None)
     cfg = CalibrationConfig()
     rows = []

@@ -33,6 +33,7 @@ class RefineConfig:
     ignore_tool: bool = False
     keypoint_weight: float = 0.002  # weight of the keypoint reprojection term (needs the keypoints); chosen on validation episodes
     keypoint_scale: float = 0.01  # Cauchy scale of that term, fraction of the image diagonal
+    coarse_iterations: int = 0  # steps at half the mask resolution first; 60 was marginally better for 28 % more time (README)
 
 
 def soft_iou(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -86,19 +87,26 @@ def refine_pose(
 
     with torch.no_grad():
         before = soft_iou(render_silhouette(robot, meshes, q, T0_t, K, h, w), target)
-    best, best_loss = T0_t.clone(), float("inf")
-    for _ in range(cfg.iterations):
-        T = pose()
-        sil = render_silhouette(robot, meshes, q, T, K, h, w)
-        zone = tool_zone(robot, q, T.detach(), K, h, w) if cfg.ignore_tool else None
-        loss = silhouette_loss(sil, target, zone)
-        if use_kp:
-            loss = loss + cfg.keypoint_weight * keypoint_term(T, kp3d, kp_uv, kp_w, K_full, scale_px)
-        if loss.item() < best_loss:
-            best_loss, best = loss.item(), pose().detach().clone()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    best = T0_t.clone()
+    for iterations, factor in ((cfg.coarse_iterations, 2), (cfg.iterations, 1)):
+        if iterations <= 0:
+            continue
+        hs, ws = h // factor, w // factor
+        K_s = torch.tensor(intr.resized(ws, hs).K, dtype=torch.float32)
+        target_s = torch.nn.functional.adaptive_avg_pool2d(target[:, None], (hs, ws))[:, 0] if factor > 1 else target
+        best_loss = float("inf")  # losses of different resolutions do not compare
+        for _ in range(iterations):
+            T = pose()
+            sil = render_silhouette(robot, meshes, q, T, K_s, hs, ws)
+            zone = tool_zone(robot, q, T.detach(), K_s, hs, ws) if cfg.ignore_tool else None
+            loss = silhouette_loss(sil, target_s, zone)
+            if use_kp:
+                loss = loss + cfg.keypoint_weight * keypoint_term(T, kp3d, kp_uv, kp_w, K_full, scale_px)
+            if loss.item() < best_loss:
+                best_loss, best = loss.item(), pose().detach().clone()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
     with torch.no_grad():
         after = soft_iou(render_silhouette(robot, meshes, q, best, K, h, w), target)
     T = best.double().numpy()
