@@ -10,11 +10,13 @@ lies on one: exact). Inside, only outline edges whose outer side no triangle cov
 pixel out from the edge's middle) count, so a link seen in front of another does not dim it. The
 soft mask is `sigmoid(-d / tau)`, rescaled to reach exactly 0 at `d = 5 tau` and 1 at
 `d = -5 tau`, so that evaluating pixels in windows around the edges keeps it continuous. Coverage
-itself is a hard test (no gradient); the gradient flows through the edge distances. Unlike SoftRas'
-`1 - prod(1 - p)`, the union does not swell with many overlapping faces.
+itself is a hard test (no gradient); the gradient flows through the edge distances. Meshes are
+assumed consistently wound (the Panda's are): an edge between faces wound against each other looks
+like a fold; the probe keeps it from dimming the inside except within about a pixel of the
+outline. Unlike SoftRas' `1 - prod(1 - p)`, the union does not swell with many overlapping faces.
 
 Meshes are decimated (`mesh_cache`) so a Panda is a few thousand triangles; cost is
-proportional to the pixels near each triangle.
+proportional to the pixels near each outline edge.
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ class MeshTopology:
 
     edges: torch.Tensor  # (E, 2) vertex indices
     edge_faces: torch.Tensor  # (E, 2) the faces beside each edge; second -1 on a border (or where > 2 faces meet)
-    edge_slots: torch.Tensor  # (E, 2) which edge (0-2) of those faces it is
+    edge_forward: torch.Tensor  # (E, 2) bool: that face's winding runs along the edge from its end 0 to end 1
 
 
 def mesh_topology(faces: np.ndarray, vertex_ids: np.ndarray | None = None) -> MeshTopology:
@@ -97,12 +99,13 @@ def mesh_topology(faces: np.ndarray, vertex_ids: np.ndarray | None = None) -> Me
     order = np.argsort(inv, kind="stable")
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     edge_faces = np.full((len(counts), 2), -1, dtype=np.int64)
-    edge_slots = np.zeros((len(counts), 2), dtype=np.int64)
-    edge_faces[:, 0], edge_slots[:, 0] = np.divmod(order[starts], 3)
+    edge_faces[:, 0] = order[starts] // 3
     two = counts == 2
-    edge_faces[two, 1], edge_slots[two, 1] = np.divmod(order[starts[two] + 1], 3)
+    edge_faces[two, 1] = order[starts[two] + 1] // 3
+    forward = np.ones((len(counts), 2), dtype=bool)  # the first face defines the edge's direction
+    forward[two, 1] = ends[order[starts[two] + 1], 0] == ends[first[two], 0]
     raw = np.stack([faces, np.roll(faces, -1, axis=1)], -1).reshape(-1, 2)
-    return MeshTopology(torch.from_numpy(raw[first]), torch.from_numpy(edge_faces), torch.from_numpy(edge_slots))
+    return MeshTopology(torch.from_numpy(raw[first]), torch.from_numpy(edge_faces), torch.from_numpy(forward))
 
 
 def _pairs(tri_px: np.ndarray, valid: np.ndarray, height: int, width: int, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -181,8 +184,7 @@ def soft_silhouette(
     sd = seg[:, :, 1] - seg[:, :, 0]
     length = sd.norm(dim=-1).clamp_min(1e-9)
     # unit normal pointing away from the drawn face (outward), for the edge running from end 0 to end 1
-    slot = topo.edge_slots[torch.arange(len(f0))[None], use_f1]  # (B, E)
-    runs_forward = (faces[face_e, slot] == topo.edges[None, :, 0]).to(uv.dtype) * 2 - 1
+    runs_forward = topo.edge_forward[torch.arange(len(f0))[None], use_f1].to(uv.dtype) * 2 - 1  # (B, E)
     normal = torch.stack([sd[..., 1], -sd[..., 0]], -1) / length[..., None] * (sign_e * runs_forward)[..., None]
     margin = 5 * s.tau_px
     floor = torch.sigmoid(torch.tensor(-margin / s.tau_px, dtype=uv.dtype))
