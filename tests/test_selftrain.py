@@ -123,3 +123,13 @@ def test_episode_masks_are_read_at_the_mask_size_and_missing_ones_are_a_clear_er
         episode_masks(load_episode(copy, panda.joint_names), 60, 80)
     with pytest.raises(InputError, match="unknown mask source"):
         selftrain(SelfTrainConfig(episodes=[full_episode], out=str(tmp_path / "r"), mask_source="sam"), progress=False)
+
+
+def test_a_diverged_solve_does_not_become_the_episode_estimate():
+    from ctrnetx.train.selftrain import keeps_pose
+
+    cfg = SelfTrainConfig(episodes=["unused"], out="unused")  # 4 % of the diagonal: 16 px at 320x240
+    assert keeps_pose({"reprojection_px": 6.0}, 320, 240, cfg)
+    assert not keeps_pose({"reprojection_px": 641820.8}, 320, 240, cfg)
+    assert not keeps_pose({"reprojection_px": 17.0}, 320, 240, cfg) and keeps_pose({"reprojection_px": 17.0}, 640, 480, cfg)
+    assert not keeps_pose({"skipped": True}, 320, 240, cfg)

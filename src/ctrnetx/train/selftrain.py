@@ -69,6 +69,7 @@ class SelfTrainConfig:
     confidence_threshold: float = 0.1
     part_threshold: float = 0.5
     reprojection_scale: float = 0.01  # of the image diagonal: weight exp(-err / (scale * diag))
+    keep_pose_below: float = 0.04  # an episode's estimate follows a step's PnP only when its reprojection error is below this fraction of the diagonal
     checkpoint_every: int = 25
     seed: int = 0
     ignore_tool: bool = True  # render without the tool, no penalty near the flange (chosen on validation episodes)
@@ -240,6 +241,14 @@ def selftrain_step(
     return loss, record, T[0].detach()
 
 
+def keeps_pose(record: dict, width: int, height: int, cfg: SelfTrainConfig) -> bool:
+    """Whether a step's PnP pose replaces the episode's estimate: a diverged solve (reprojection
+    errors of thousands of pixels happen when the keypoints disagree) would otherwise become the
+    start of every later solve of that episode."""
+    err = record.get("reprojection_px")
+    return err is not None and err < cfg.keep_pose_below * float(np.hypot(width, height))
+
+
 def _truncate_metrics(path: str, step: int) -> None:
     if not os.path.exists(path):
         return
@@ -326,7 +335,9 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 5.0)
             opt.step()
-            state.T = T_new
+            record["pose_kept"] = keeps_pose(record, state.episode.intrinsics.width, state.episode.intrinsics.height, cfg)
+            if record["pose_kept"]:
+                state.T = T_new
         step += 1
         bar.update(1)
         bar.set_postfix(iou=record.get("soft_iou", float("nan")), reproj=record.get("reprojection_px", float("nan")))
