@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ctrnetx.geometry.intrinsics import Intrinsics
+from ctrnetx.geometry.intrinsics import Intrinsics, project_points
 from ctrnetx.geometry.se3 import axis_angle_to_matrix, make_transform
 from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, arm_links, render_silhouette, silhouette_loss, tool_zone
 from ctrnetx.robot.model import Robot
@@ -44,9 +44,8 @@ def keypoint_term(T: torch.Tensor, kp3d: torch.Tensor, uv: torch.Tensor, w: torc
     """Weighted mean Cauchy loss `log(1 + (r / scale)^2)` of the reprojection errors `r` (px) of
     keypoints `kp3d (N, 3)` (base frame) detected at `uv (N, 2)` with weights `w (N,)`, at pose `T`."""
     p = kp3d @ T[:3, :3].T + T[:3, 3]
-    z = p[:, 2].clamp_min(1e-3)
-    proj = torch.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], -1)
-    r2 = ((proj - uv) ** 2).sum(-1) / scale_px**2
+    p = torch.cat([p[:, :2], p[:, 2:].clamp_min(1e-3)], -1)  # behind the camera: far off, finite
+    r2 = ((project_points(p, K) - uv) ** 2).sum(-1) / scale_px**2
     return (w * torch.log1p(r2)).sum() / w.sum().clamp_min(1e-9)
 
 
