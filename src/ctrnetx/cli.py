@@ -202,28 +202,50 @@ def selftrain_cmd(
     data: list[Path] = typer.Option(..., help="Unlabelled episode folder(s), or folders of episodes (repeat the option)."),
     out: Path = typer.Option(..., help="Run folder: config, checkpoint, model, metrics (re-run to resume)."),
     init: Optional[Path] = typer.Option(None, help="Starting keypoint model (default: the built-in one)."),
-    steps: int = typer.Option(300, help="Optimiser steps."),
-    frames_per_step: int = typer.Option(4, help="Frames of one episode per step."),
-    lr: float = typer.Option(5e-5, help="Learning rate (Adam)."),
-    pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="Weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only (default; the option measured no better, see README)."),
-    masks: str = typer.Option("model", help="Robot masks to match: 'model' (the starting model's predictions) or 'episode' (each episode's masks/<image stem>.png, e.g. from a segmentation tool)."),
+    method: str = typer.Option("silhouette", help="'labels': pseudo-labels checked by each episode's pose, learnt on augmented frames; 'silhouette': differentiable PnP and rendered silhouette against the predicted masks (CtRNet's scheme)."),
+    steps: int = typer.Option(300, help="Optimiser steps (per round with --method labels)."),
+    rounds: int = typer.Option(2, min=1, help="labels: label-and-train rounds; each round labels with the latest model."),
+    source: Optional[list[Path]] = typer.Option(None, help="labels: labelled synthetic folder(s) from `ctrnetx synth` mixed into every batch (half of it), so the model does not forget."),
+    lr: Optional[float] = typer.Option(None, help="Learning rate (default 3e-4 for labels, 5e-5 for silhouette)."),
+    frames_per_step: int = typer.Option(4, help="silhouette: frames of one episode per step."),
+    pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="silhouette: weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only."),
+    masks: str = typer.Option("model", help="silhouette: robot masks to match, 'model' (the starting model's predictions) or 'episode' (each episode's masks/<image stem>.png, e.g. from a segmentation tool)."),
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
-    """Self-train the keypoint model on unlabelled episodes: keypoints -> differentiable PnP ->
-    rendered silhouette, compared with the predicted robot mask. Evaluate on other episodes."""
+    """Self-train the keypoint model on unlabelled episodes (images and joints) of your setup.
+    Evaluate the result on other episodes."""
     from ctrnetx.pipeline.evaluate import find_episodes
-    from ctrnetx.train.selftrain import SelfTrainConfig, selftrain
 
     episodes = [ep for d in data for ep in find_episodes(str(d))]
-    cfg = SelfTrainConfig(
-        episodes=episodes, out=str(out), init=str(init) if init else None, steps=steps, frames_per_step=frames_per_step, lr=lr, seed=seed,
-        refine_first=pseudo_label_weight > 0, pseudo_label_weight=pseudo_label_weight, anchor_weight=1.0 if pseudo_label_weight > 0 else 0.0, mask_source=masks,
-    )
-    r = selftrain(cfg)
-    last = r["last"]
-    typer.echo(f"self-trained {r['steps']} steps on {r['episodes_used']} episodes ({r['episodes_skipped']} skipped: no first estimate)")
-    if "soft_iou" in last:
-        typer.echo(f"last step: silhouette soft IoU {last['soft_iou']:.3f}, reprojection {last['reprojection_px']:.2f} px")
+    if method == "labels":
+        from ctrnetx.data.episode import load_episode, robot_ref_of
+        from ctrnetx.robot.spec import load_robot
+        from ctrnetx.train.pseudo_labels import PseudoLabelConfig, selftrain_labels
+
+        robots = {robot_ref_of(p) for p in episodes}
+        if len(robots) > 1:
+            raise InputError(f"the episodes are of several robots ({', '.join(sorted(robots))}); self-train on one robot's episodes")
+        robot = load_robot(robots.pop())
+        cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, rounds=rounds, steps_per_round=steps, source=[str(s) for s in source or []], seed=seed)
+        if lr is not None:
+            cfg.lr = lr
+        r = selftrain_labels(cfg, [load_episode(p, robot.joint_names) for p in episodes])
+        for rec in r["rounds"]:
+            typer.echo(f"round {rec['round'] + 1}: pseudo-labels from {rec['episodes_labelled']} of {r['episodes']} episodes ({rec['frames']} frames)")
+    elif method == "silhouette":
+        from ctrnetx.train.selftrain import SelfTrainConfig, selftrain
+
+        cfg = SelfTrainConfig(
+            episodes=episodes, out=str(out), init=str(init) if init else None, steps=steps, frames_per_step=frames_per_step, lr=lr if lr is not None else 5e-5, seed=seed,
+            refine_first=pseudo_label_weight > 0, pseudo_label_weight=pseudo_label_weight, anchor_weight=1.0 if pseudo_label_weight > 0 else 0.0, mask_source=masks,
+        )
+        r = selftrain(cfg)
+        last = r["last"]
+        typer.echo(f"self-trained {r['steps']} steps on {r['episodes_used']} episodes ({r['episodes_skipped']} skipped: no first estimate)")
+        if "soft_iou" in last:
+            typer.echo(f"last step: silhouette soft IoU {last['soft_iou']:.3f}, reprojection {last['reprojection_px']:.2f} px")
+    else:
+        raise InputError(f"unknown self-training method '{method}': use labels or silhouette")
     typer.echo(f"model: {r['model']}  (evaluate it on episodes it was not trained on)")
 
 

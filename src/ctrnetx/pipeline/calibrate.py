@@ -56,7 +56,9 @@ class Calibration:
     frames: list[dict]
 
 
-def _project(T: np.ndarray, K: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_with_depth(T: np.ndarray, K: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels `(..., 2)` and camera depths `(...,)` m of base-frame points `p (..., 3)` m under
+    `T (4, 4)` (camera <- base) and pinhole `K (3, 3)`, no distortion."""
     c = p @ T[:3, :3].T + T[:3, 3]
     z = c[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -114,7 +116,7 @@ def _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px) -> PnPResult:
 
 
 def _reselect(T, kp3d, uv, conf, K, w, h, radius_px, min_conf) -> np.ndarray:
-    proj, z = _project(T, K, kp3d)
+    proj, z = project_with_depth(T, K, kp3d)
     close = np.linalg.norm(proj - uv, axis=-1) < radius_px
     return _in_frame(proj, z, w, h) & close & (conf >= min_conf)
 
@@ -263,7 +265,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             summary["reason"] = "no frame had enough usable keypoints for PnP"
     # reprojection error of the used keypoints under the final estimate
     if T_final is not None and used.any():
-        proj, _ = _project(T_final, K, kp3d)
+        proj, _ = project_with_depth(T_final, K, kp3d)
         err = np.linalg.norm(proj - det.uv, axis=-1)[used]
         summary["reprojection_error_px"] = {"mean": float(err.mean()), "median": float(np.median(err))}
     summary["frames_total"] = len(episode)

@@ -1,0 +1,318 @@
+"""Self-training by geometrically checked pseudo-labels (`ctrnetx selftrain --method labels`).
+
+An episode has one fixed camera and known joints, so the keypoints of all its frames must agree
+with a single `T_cam_base`. Each round:
+
+1. the teacher (the starting model, later the previous round's student) detects keypoints on
+   every unlabelled frame and the episode is calibrated in batch mode (RANSAC + re-selection);
+2. every keypoint gets a label from that pose (`label_episode`):
+   - *detected*: a keypoint the pose rests on (a PnP inlier) whose detection lies within
+     `label_radius` of its projection keeps its detection as the target (weight 1);
+   - *filled in* (`fill_weight`): a keypoint the teacher did not find, whose projection lands in
+     the frame and inside the teacher's robot mask, gets its projection as the target;
+   - *out of frame*: a keypoint projected clearly outside the image is taught "no peak" (weight
+     `out_of_frame_weight`), which is what partial views need;
+   - every other keypoint gets no loss.
+   Episodes whose pose rests on too few keypoints, whose keypoints disagree with it (median
+   reprojection error above `max_episode_error`) or where fewer than `min_labels_per_frame`
+   detections per frame agree with it give no labels;
+3. the student learns those labels on strongly augmented copies of the frames (the pre-training
+   augmentations: geometry, colour, blur, noise, occluders), with the teacher's robot mask and
+   part probabilities as soft targets, optionally mixed with labelled synthetic frames of the
+   pre-training domain (`source`), which keeps it from forgetting.
+
+No ground truth is read and no checkpoint is chosen by a score: the run's result is its last
+model. Report accuracy on other episodes than the ones trained on (the model's metadata lists them).
+
+Run folder: `config.json`, `labels_<round>.npz` and `labels_<round>.json` (per-episode label
+counts), `checkpoint.pt` (resume), `model.safetensors` (latest weights), `metrics.jsonl`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from ctrnetx.codecs.heatmap import HeatmapCodec
+from ctrnetx.data.augment import AugmentConfig, augment_sample
+from ctrnetx.data.episode import Episode
+from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
+from ctrnetx.data.io import read_image, write_json
+from ctrnetx.errors import InputError
+from ctrnetx.models.keypoint_net import KeypointNet
+from ctrnetx.models.store import load_model, save_model
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, run_detection
+from ctrnetx.pipeline.detect import Detections, network_input_size
+from ctrnetx.robot.model import Robot
+from ctrnetx.robot.spec import load_robot
+
+
+@dataclass
+class PseudoLabelConfig:
+    episodes: list[str]
+    out: str
+    init: str | None = None  # starting model; None = the built-in one
+    rounds: int = 2
+    steps_per_round: int = 300
+    batch_size: int = 8
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    label_radius: float = 0.02  # detection kept as a label within this fraction of the image diagonal of its projection
+    fill_weight: float = 0.3  # weight of labels at the projection of keypoints the teacher missed; 0 = none
+    out_of_frame_weight: float = 1.0  # weight of "no peak" for keypoints projected outside the image
+    out_of_frame_margin: float = 0.03  # ... by more than this fraction of the diagonal
+    max_episode_error: float = 0.02  # episodes whose median reprojection error exceeds this fraction of the diagonal give no labels
+    min_episode_keypoints: int = 20  # ... and those whose pose rests on fewer keypoints
+    min_labels_per_frame: float = 4.0  # ... and those where fewer detections per frame agree with the pose (a wrong pose that fits a few keypoints)
+    heatmap_weight: float = 100.0
+    mask_weight: float = 0.5
+    part_weight: float = 0.2
+    source: list[str] = field(default_factory=list)  # labelled synthetic dataset folders mixed in (pre-training domain)
+    source_fraction: float = 0.5  # share of each batch from `source`
+    seed: int = 0
+    checkpoint_every: int = 50
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+@dataclass
+class EpisodeLabels:
+    """Pseudo-labels of one episode's frames: `uv (T, K, 2)` target px in the original images,
+    `weight (T, K)` (0 = no loss), `in_frame (T, K)` (False: target "no peak"), `mask (T, h, w)` and
+    `parts (T, P)` the teacher's probabilities; `counts` per label kind."""
+
+    uv: np.ndarray
+    weight: np.ndarray
+    in_frame: np.ndarray
+    mask: np.ndarray
+    parts: np.ndarray
+    counts: dict
+
+
+def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: PseudoLabelConfig) -> tuple[EpisodeLabels | None, dict]:
+    """Pseudo-labels from the teacher's detections `det` and the batch pose they give (see the
+    module doc). Returns `(None, record)` when the episode gives no labels."""
+    cal = calibrate_from_detections(ep, robot, keypoint_set, part_names, det, CalibrationConfig(bootstrap=0, reselect=True))
+    record: dict = {"episode": ep.root}
+    if cal.T_cam_base is None:
+        return None, {**record, "skipped": cal.summary.get("reason", "no pose")}
+    intr = ep.intrinsics
+    diag = float(np.hypot(intr.width, intr.height))
+    used = np.array([f["used"] for f in cal.frames], dtype=bool)
+    err_med = cal.summary.get("reprojection_error_px", {}).get("median", np.inf)
+    record.update(keypoints_used=int(used.sum()), reprojection_median_px=round(float(err_med), 3))
+    if used.sum() < cfg.min_episode_keypoints or err_med > cfg.max_episode_error * diag:
+        return None, {**record, "skipped": "too few keypoints agree with one pose"}
+    kp3d = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), keypoint_set).numpy()
+    proj, z = project_with_depth(cal.T_cam_base, intr.K, kp3d)
+    dist = np.linalg.norm(proj - det.uv, axis=-1)
+    m = cfg.out_of_frame_margin * diag
+    inside = (z > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] < intr.width - 0.5) & (proj[..., 1] >= -0.5) & (proj[..., 1] < intr.height - 0.5)
+    detected = used & inside & (dist < cfg.label_radius * diag)
+    far_out = (z > 0) & ((proj[..., 0] < -m) | (proj[..., 0] > intr.width + m) | (proj[..., 1] < -m) | (proj[..., 1] > intr.height + m))
+    h, w = det.mask_prob.shape[1:]
+    grown = cv2.dilate((det.mask_prob > 0.5).astype(np.uint8).transpose(1, 2, 0), np.ones((5, 5), np.uint8)).reshape(h, w, -1).transpose(2, 0, 1)
+    mu = np.clip(np.round((np.nan_to_num(proj[..., 0]) + 0.5) * w / intr.width - 0.5), 0, w - 1).astype(int)
+    mv = np.clip(np.round((np.nan_to_num(proj[..., 1]) + 0.5) * h / intr.height - 0.5), 0, h - 1).astype(int)
+    frame = np.broadcast_to(np.arange(len(ep))[:, None], mu.shape)
+    filled = ~detected & inside & (grown[frame, mv, mu] > 0) if cfg.fill_weight > 0 else np.zeros_like(detected)
+    out = ~detected & far_out & (cfg.out_of_frame_weight > 0)
+    uv = np.where(detected[..., None], det.uv, np.nan_to_num(proj, nan=-1e4, posinf=-1e4, neginf=-1e4))
+    weight = np.where(detected, 1.0, np.where(filled, cfg.fill_weight, np.where(out, cfg.out_of_frame_weight, 0.0))).astype(np.float32)
+    if detected.sum() < cfg.min_labels_per_frame * len(ep):
+        return None, {**record, "detected": int(detected.sum()), "skipped": "too few detections agree with the pose"}
+    counts = {"detected": int(detected.sum()), "filled": int(filled.sum()), "out_of_frame": int(out.sum()), "none": int((weight == 0).sum())}
+    labels = EpisodeLabels(uv.astype(np.float32), weight, ~out, det.mask_prob.astype(np.float32), det.part_prob.astype(np.float32), counts)
+    return labels, {**record, **counts}
+
+
+class PseudoLabelDataset(torch.utils.data.Dataset):
+    """Pseudo-labelled frames as training samples, in `FrameDataset`'s item format (`uv` at the
+    network input, `weight`, `in_frame`, `visible`, soft `mask` and `parts`)."""
+
+    def __init__(self, episodes: list[Episode], labels: list[EpisodeLabels], input_size: tuple[int, int], augment: AugmentConfig | None, seed: int = 0):
+        self.width, self.height = input_size
+        self.augment = augment
+        self.seed = seed
+        self.epoch = 0
+        self.items = [(ep, lab, i) for ep, lab in zip(episodes, labels) for i in range(len(ep)) if lab.weight[i].any()]
+        self._images: dict[str, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _image(self, ep: Episode, i: int) -> np.ndarray:
+        path = ep.image_path(i)
+        if path not in self._images:  # episodes are small; keep the resized frames
+            self._images[path] = cv2.resize(read_image(path), (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return self._images[path]
+
+    def __getitem__(self, k: int) -> dict:
+        ep, lab, i = self.items[k]
+        intr = ep.intrinsics
+        sx, sy = self.width / intr.width, self.height / intr.height
+        rgb = self._image(ep, i)
+        mask = cv2.resize(lab.mask[i], (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+        uv = resize_uv(lab.uv[i].astype(np.float64), sx, sy)
+        if self.augment is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, k, 7])
+            rgb, mask, uv = augment_sample(rng, rgb, mask, uv, self.augment)
+        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height - 0.5)
+        in_frame = lab.in_frame[i] & inside
+        weight = lab.weight[i].copy()
+        moved_out = lab.in_frame[i] & ~inside  # the augmentation pushed a labelled point out: "no peak" is then right
+        weight[moved_out & (weight > 0)] = 1.0
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0,
+            "uv": torch.from_numpy(uv).float(),
+            "in_frame": torch.from_numpy(in_frame),
+            "visible": torch.from_numpy(in_frame & (weight > 0)),
+            "weight": torch.from_numpy(weight).float(),
+            "mask": torch.from_numpy(np.clip(mask, 0, 1).astype(np.float32))[None],
+            "parts": torch.from_numpy(lab.parts[i].copy()),
+            "scale": torch.tensor([sx, sy], dtype=torch.float32),
+        }
+
+
+def pseudo_label_loss(out, batch: dict, codec: HeatmapCodec, cfg: PseudoLabelConfig) -> tuple[torch.Tensor, dict]:
+    """Weighted heatmap MSE plus soft BCE on mask and parts (`FrameDataset`-style batch)."""
+    hm = out.heatmaps.float()
+    h, w = hm.shape[-2:]
+    target = codec.encode(batch["uv"], batch["in_frame"], (w, h))
+    per_kp = ((hm - target) ** 2).mean((-2, -1))
+    l_hm = (per_kp * batch["weight"]).sum(1).mean() * cfg.heatmap_weight
+    l_mask = F.binary_cross_entropy_with_logits(out.mask_logits.float(), F.interpolate(batch["mask"], size=(h, w), mode="area"))
+    l_part = F.binary_cross_entropy_with_logits(out.part_logits.float(), batch["parts"])
+    return l_hm + cfg.mask_weight * l_mask + cfg.part_weight * l_part, {"heatmap": l_hm.item(), "mask": l_mask.item(), "part": l_part.item()}
+
+
+def _save_labels(path: str, labels: list[EpisodeLabels | None]) -> None:
+    arrays = {}
+    for j, lab in enumerate(labels):
+        if lab is not None:
+            for f in ("uv", "weight", "in_frame", "mask", "parts"):
+                arrays[f"{j}_{f}"] = getattr(lab, f)
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _load_labels(path: str, n: int) -> list[EpisodeLabels | None]:
+    with np.load(path) as z:
+        return [EpisodeLabels(*(z[f"{j}_{f}"] for f in ("uv", "weight", "in_frame", "mask", "parts")), {}) if f"{j}_uv" in z else None for j in range(n)]
+
+
+def _collate(batch: list[dict]) -> dict:
+    return {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
+
+
+def _batches(dataset, n: int, rng: np.random.Generator):
+    """`n` random items of `dataset` as one batch."""
+    return _collate([dataset[int(i)] for i in rng.choice(len(dataset), size=n, replace=len(dataset) < n)])
+
+
+def _config_dict(cfg: PseudoLabelConfig) -> dict:
+    d = json.loads(json.dumps(asdict(cfg)))
+    d["episodes"] = [os.path.abspath(p) for p in cfg.episodes]
+    return d
+
+
+def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: bool = True) -> dict:
+    """Run (or resume) self-training by pseudo-labels; returns a summary."""
+    if not episodes:
+        raise InputError("no episodes to self-train on")
+    torch.manual_seed(cfg.seed)
+    model = load_model(cfg.init)
+    robot = load_robot(model.cfg.robot)
+    for ep in episodes:
+        if ep.robot_ref != model.cfg.robot:
+            raise InputError(f"episode {ep.root} is of robot '{ep.robot_ref}', the model is for '{model.cfg.robot}'")
+    ks, parts = model.cfg.keypoint_set, list(model.cfg.part_names)
+    os.makedirs(cfg.out, exist_ok=True)
+    cfg_path, ckpt_path = os.path.join(cfg.out, "config.json"), os.path.join(cfg.out, "checkpoint.pt")
+    mine = _config_dict(cfg)
+    if os.path.exists(cfg_path):
+        with open(cfg_path) as f:
+            old = json.load(f)
+        if {k: v for k, v in old.items() if k not in ("rounds", "steps_per_round")} != {k: v for k, v in mine.items() if k not in ("rounds", "steps_per_round")}:
+            raise InputError(f"{cfg.out} holds a self-training run with other settings; use a new --out folder or the same options")
+    write_json(cfg_path, mine)
+    size = network_input_size(model, episodes[0].intrinsics.width, episodes[0].intrinsics.height)
+    source = None
+    if cfg.source and cfg.source_fraction > 0:
+        source = FrameDataset(list_frames(cfg.source), ks, parts, (model.cfg.input_width, model.cfg.input_height), cfg.augment, cfg.seed)
+        if len(source) == 0:
+            raise InputError(f"no labelled frames in {cfg.source}; make some with `ctrnetx synth`")
+        if (model.cfg.input_width, model.cfg.input_height) != size:
+            raise InputError(f"the episodes' images give network input {size[0]}x{size[1]}, the source frames {model.cfg.input_width}x{model.cfg.input_height}; mix only frames of one aspect ratio")
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rnd, step = 0, 0
+    if os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        rnd, step = int(ck["round"]), int(ck["step"])
+    codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
+    metrics_path = os.path.join(cfg.out, "metrics.jsonl")
+    meta = {"selftrain_episodes": mine["episodes"], "init": cfg.init or "built-in", "method": "labels"}
+    n_src = int(round(cfg.batch_size * cfg.source_fraction)) if source is not None else 0
+    t0 = time.time()
+    summary_rounds = []
+    while rnd < cfg.rounds:
+        labels_path = os.path.join(cfg.out, f"labels_{rnd}.npz")
+        if os.path.exists(labels_path):
+            labels = _load_labels(labels_path, len(episodes))
+        else:
+            model.eval()
+            labels, records = [], []
+            for ep in tqdm(episodes, desc=f"round {rnd + 1}: pseudo-labels", unit="episode", disable=None if progress else True):
+                det = run_detection(model, ep, CalibrationConfig(), progress=False)
+                lab, rec = label_episode(ep, robot, ks, parts, det, cfg)
+                labels.append(lab)
+                records.append(rec)
+            _save_labels(labels_path, labels)
+            write_json(os.path.join(cfg.out, f"labels_{rnd}.json"), records)
+        kept = [(ep, lab) for ep, lab in zip(episodes, labels) if lab is not None]
+        if not kept:
+            raise InputError("no episode gave pseudo-labels: the starting model finds too few keypoints that agree with one pose; self-train on episodes where more of the robot is in view")
+        target = PseudoLabelDataset([e for e, _ in kept], [lab for _, lab in kept], size, cfg.augment, cfg.seed + rnd)
+        model.train()
+        bar = tqdm(total=cfg.steps_per_round, initial=step, desc=f"round {rnd + 1}/{cfg.rounds}: train", unit="step", disable=None if progress else True)
+        while step < cfg.steps_per_round:
+            rng = np.random.default_rng([cfg.seed, rnd, step])
+            target.epoch = step
+            batch = _batches(target, cfg.batch_size - n_src, rng)
+            if n_src:
+                source.epoch = rnd * cfg.steps_per_round + step
+                b2 = _batches(source, n_src, rng)
+                batch = {k: torch.cat([batch[k], b2[k]]) for k in ("image", "uv", "in_frame", "weight", "mask", "parts")}
+            out = model(batch["image"].contiguous(memory_format=torch.channels_last))
+            loss, parts_loss = pseudo_label_loss(out, batch, codec, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+            if step % 10 == 0:
+                with open(metrics_path, "a") as f:
+                    f.write(json.dumps({"round": rnd, "step": step, "loss": loss.item(), **parts_loss, "elapsed_s": round(time.time() - t0, 1)}) + "\n")
+            done = step == cfg.steps_per_round
+            if step % cfg.checkpoint_every == 0 or done:
+                r_next, s_next = (rnd + 1, 0) if done else (rnd, step)
+                tmp = ckpt_path + ".tmp"
+                torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "round": r_next, "step": s_next}, tmp)
+                os.replace(tmp, ckpt_path)
+                save_model(model, os.path.join(cfg.out, "model.safetensors"), {**meta, "round": r_next, "step": s_next})
+        bar.close()
+        summary_rounds.append({"round": rnd, "episodes_labelled": len(kept), "frames": len(target)})
+        rnd, step = rnd + 1, 0
+    return {"rounds": summary_rounds, "episodes": len(episodes), "model": os.path.join(cfg.out, "model.safetensors")}

@@ -1,0 +1,123 @@
+"""Self-training by pseudo-labels: the labels follow the episode's pose (inlier detections kept,
+missed keypoints filled in at the projection, out-of-frame ones taught "no peak", episodes that fit
+no pose skipped), augmented samples move labels with the image, and the loop writes a model and
+resumes."""
+
+import dataclasses
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from ctrnetx.data.augment import AugmentConfig
+from ctrnetx.data.episode import load_episode
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+from ctrnetx.errors import InputError
+from ctrnetx.models.store import load_model, model_metadata
+from ctrnetx.pipeline.calibrate import project_with_depth
+from ctrnetx.pipeline.detect import Detections
+from ctrnetx.train.pseudo_labels import PseudoLabelConfig, PseudoLabelDataset, label_episode, selftrain_labels
+
+
+@pytest.fixture(scope="module")
+def episode_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("pl"))
+    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 6), p_episode_partial=0.0)
+    generate(SynthJob(out, 1, seed=2001, workers=1), cfg, progress=False)
+    return os.path.join(out, "episodes", "episode_00000")
+
+
+def _true_detections(ep, panda, rng, keypoint_set="dense"):
+    """Detections at the true projections (0.5 px noise), full masks, all parts visible; the true pose."""
+    with open(os.path.join(ep.root, "ground_truth.json")) as f:
+        T = np.asarray(json.load(f)["T_cam_base"])
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), keypoint_set).numpy()
+    uv, _ = project_with_depth(T, ep.intrinsics.K, kp3d)
+    uv = uv + rng.normal(0, 0.5, uv.shape)
+    n, k = uv.shape[:2]
+    det = Detections(uv, np.full((n, k), 0.9, np.float32), np.ones((n, len(panda.part_names)), np.float32), np.ones((n, 60, 80), np.float32))
+    return det, T, kp3d
+
+
+def test_labels_keep_inliers_fill_in_missed_keypoints_and_teach_no_peak_outside(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    rng = np.random.default_rng(0)
+    det, T, kp3d = _true_detections(ep, panda, rng)
+    # the detections of keypoints 3 and 7 are 60 px off in every frame (the teacher missed them)
+    det.uv[:, [3, 7]] += 60.0
+    cfg = PseudoLabelConfig(episodes=[], out="unused", fill_weight=0.3)
+    lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg)
+    assert lab is not None and "skipped" not in rec
+    uv_true, z = project_with_depth(T, ep.intrinsics.K, kp3d)
+    inside = (uv_true[..., 0] >= 0) & (uv_true[..., 0] < 320) & (uv_true[..., 1] >= 0) & (uv_true[..., 1] < 240)
+    good = inside.copy()
+    good[:, [3, 7]] = False
+    assert (lab.weight[good] == 1.0).all()  # every in-frame detection that fits the pose is a label
+    assert np.abs(lab.uv[good] - det.uv[good]).max() < 1e-3  # ... at the detection
+    missed = inside[:, [3, 7]]
+    assert missed.any() and np.allclose(lab.weight[:, [3, 7]][missed], 0.3)  # the wrong ones are filled in
+    assert np.linalg.norm(lab.uv[:, [3, 7]][missed] - uv_true[:, [3, 7]][missed], axis=-1).max() < 3.0  # ... near the truth
+    assert rec["detected"] == int(good.sum())
+    assert lab.in_frame[inside].all()
+
+
+def test_a_keypoint_projected_outside_the_image_gets_no_peak(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, T, kp3d = _true_detections(ep, panda, np.random.default_rng(1))
+    # crop the camera: only the left half of the image stays, the right half's keypoints leave it
+    ep = dataclasses.replace(ep, intrinsics=ep.intrinsics.cropped(0, 0, 160, 240))
+    uv_true, _ = project_with_depth(T, ep.intrinsics.K, kp3d)
+    det.mask_prob = det.mask_prob[:, :, :40]
+    far = uv_true[..., 0] > 160 + 0.03 * np.hypot(160, 240)
+    assert far.any() and (~far).sum() > 4 * len(ep)
+    lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, PseudoLabelConfig(episodes=[], out="unused"))
+    assert lab is not None
+    assert (~lab.in_frame[far]).all() and (lab.weight[far] == 1.0).all()
+    assert rec["out_of_frame"] == int(far.sum())
+
+
+def test_detections_that_fit_no_pose_give_no_labels(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, _, _ = _true_detections(ep, panda, np.random.default_rng(2))
+    det.uv = np.random.default_rng(3).uniform(0, 240, det.uv.shape)  # noise, no robot
+    lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, PseudoLabelConfig(episodes=[], out="unused"))
+    assert lab is None and "skipped" in rec
+
+
+def test_augmented_samples_move_labels_with_the_image(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, _, _ = _true_detections(ep, panda, np.random.default_rng(4))
+    lab, _ = label_episode(ep, panda, "dense", list(panda.part_names), det, PseudoLabelConfig(episodes=[], out="unused"))
+    plain = PseudoLabelDataset([ep], [lab], (256, 192), None)[0]
+    shifted = PseudoLabelDataset([ep], [lab], (256, 192), AugmentConfig(scale=(1.0, 1.0), shift=0.1, rotate_deg=0.0, p_geometric=1.0, p_photometric=0.0, p_cutout=0.0, p_grayscale=0.0))[0]
+    keep = plain["in_frame"] & shifted["in_frame"] & (plain["weight"] > 0)
+    d = shifted["uv"][keep] - plain["uv"][keep]
+    assert keep.sum() > 5 and torch.allclose(d, d[0].expand_as(d), atol=1e-3) and d[0].norm() > 1.0  # one shift for all labels
+    # the image moved by the same shift: compare a patch around a label
+    u, v = plain["uv"][keep][0].round().long().tolist()
+    du, dv = d[0].round().long().tolist()
+    if 8 <= u < 248 and 8 <= v < 184 and 8 <= u + du < 248 and 8 <= v + dv < 184:
+        a = plain["image"][:, v - 4 : v + 4, u - 4 : u + 4]
+        b = shifted["image"][:, v + dv - 4 : v + dv + 4, u + du - 4 : u + du + 4]
+        assert (a - b).abs().mean() < 0.1
+
+
+def test_loop_writes_a_model_resumes_and_refuses_other_settings(episode_dir, panda, tmp_path):
+    ep = load_episode(episode_dir, panda.joint_names)
+    out = str(tmp_path / "run")
+    cfg = PseudoLabelConfig(episodes=[episode_dir], out=out, rounds=1, steps_per_round=2, batch_size=2, checkpoint_every=1, min_labels_per_frame=1.0, min_episode_keypoints=6)
+    r = selftrain_labels(cfg, [ep], progress=False)
+    if r["rounds"][0]["episodes_labelled"] == 0:
+        pytest.skip("the built-in model found no pose on this episode")
+    meta = model_metadata(os.path.join(out, "model.safetensors"))
+    assert meta["selftrain_episodes"] == [os.path.abspath(episode_dir)] and meta["method"] == "labels"
+    assert os.path.exists(os.path.join(out, "labels_0.npz")) and json.load(open(os.path.join(out, "labels_0.json")))[0]["episode"] == ep.root
+    before = load_model(None).state_dict()["heatmap_head.weight"]
+    after = load_model(os.path.join(out, "model.safetensors")).state_dict()["heatmap_head.weight"]
+    assert not torch.equal(before, after)
+    r2 = selftrain_labels(dataclasses.replace(cfg, rounds=2), [ep], progress=False)  # resumes: one more round
+    assert [x["round"] for x in r2["rounds"]] == [1] and os.path.exists(os.path.join(out, "labels_1.npz"))
+    with pytest.raises(InputError, match="other settings"):
+        selftrain_labels(dataclasses.replace(cfg, lr=1.0), [ep], progress=False)
