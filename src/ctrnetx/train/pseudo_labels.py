@@ -47,7 +47,6 @@ from ctrnetx.data.episode import Episode
 from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
 from ctrnetx.data.io import read_image, write_json
 from ctrnetx.errors import InputError
-from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model, save_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, run_detection
 from ctrnetx.pipeline.detect import Detections, network_input_size
