@@ -171,3 +171,11 @@ def test_calibrate_refine_records_the_refinement(good_episode, tmp_path):
     ref = rec["refine"]
     assert ref["frames"] == 3 and ref["soft_iou_after"] >= ref["soft_iou_before"]
     assert rec["T_cam_base"] != ref["T_cam_base_before"]
+
+
+def test_selftrain_errors_are_one_line(good_episode, tmp_path, random_model):
+    _assert_one_line_error(run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r1"), "--method", "bogus"), "unknown self-training method")
+    # an untrained model finds no keypoints that agree with one pose: nothing to learn from
+    r = run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r2"), "--init", random_model, "--steps", "1", "--rounds", "1")
+    _assert_one_line_error(r, "no episode gave pseudo-labels")
+    assert os.path.exists(tmp_path / "r2" / "labels_0.json")  # the record of why is kept

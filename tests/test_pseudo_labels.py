@@ -55,7 +55,11 @@ def test_labels_keep_inliers_fill_in_missed_keypoints_and_teach_no_peak_outside(
     good = inside.copy()
     good[:, [3, 7]] = False
     assert (lab.weight[good] == 1.0).all()  # every in-frame detection that fits the pose is a label
-    assert np.abs(lab.uv[good] - det.uv[good]).max() < 1e-3  # ... at the detection
+    err_label = np.linalg.norm(lab.uv[good] - uv_true[good], axis=-1)
+    err_det = np.linalg.norm(det.uv[good] - uv_true[good], axis=-1)
+    assert err_label.mean() < 0.5 * err_det.mean()  # ... at the projection, where the pose averaged the noise away
+    lab_d, _ = label_episode(ep, panda, "dense", list(panda.part_names), det, dataclasses.replace(cfg, label_at="detection"))
+    assert np.abs(lab_d.uv[good] - det.uv[good]).max() < 1e-3  # or at the detection
     missed = inside[:, [3, 7]]
     assert missed.any() and np.allclose(lab.weight[:, [3, 7]][missed], 0.3)  # the wrong ones are filled in
     assert np.linalg.norm(lab.uv[:, [3, 7]][missed] - uv_true[:, [3, 7]][missed], axis=-1).max() < 3.0  # ... near the truth

@@ -7,7 +7,10 @@ with a single `T_cam_base`. Each round:
    every unlabelled frame and the episode is calibrated in batch mode (RANSAC + re-selection);
 2. every keypoint gets a label from that pose (`label_episode`):
    - *detected*: a keypoint the pose rests on (a PnP inlier) whose detection lies within
-     `label_radius` of its projection keeps its detection as the target (weight 1);
+     `label_radius` of its projection gets a target at its projection (weight 1): the pose pools
+     all frames, so its projections are more precise than single detections (on shifted-domain
+     validation episodes, 3.0 px median error against 5.2 px for the detections themselves);
+     `label_at="detection"` keeps the detection instead;
    - *filled in* (`fill_weight`): a keypoint the teacher did not find, whose projection lands in
      the frame and inside the teacher's robot mask, gets its projection as the target;
    - *out of frame*: a keypoint projected clearly outside the image is taught "no peak" (weight
@@ -59,13 +62,14 @@ class PseudoLabelConfig:
     episodes: list[str]
     out: str
     init: str | None = None  # starting model; None = the built-in one
-    rounds: int = 2
+    rounds: int = 3  # chosen on validation episodes (2 and 4 were worse there)
     steps_per_round: int = 300
     batch_size: int = 8
-    lr: float = 3e-4
+    lr: float = 5e-5  # chosen on shifted-domain validation episodes (3e-4 was worse there)
     weight_decay: float = 1e-4
-    label_radius: float = 0.02  # detection kept as a label within this fraction of the image diagonal of its projection
-    fill_weight: float = 0.3  # weight of labels at the projection of keypoints the teacher missed; 0 = none
+    label_radius: float = 0.02  # a detection is a label when within this fraction of the image diagonal of its projection
+    label_at: str = "projection"  # where such a label sits: "projection" (at the episode's pose: the pose averages the detections' noise) or "detection"
+    fill_weight: float = 0.0  # weight of labels at the projection of keypoints the teacher missed; 0 = none (0.3 was worse on validation episodes)
     out_of_frame_weight: float = 1.0  # weight of "no peak" for keypoints projected outside the image
     out_of_frame_margin: float = 0.03  # ... by more than this fraction of the diagonal
     max_episode_error: float = 0.02  # episodes whose median reprojection error exceeds this fraction of the diagonal give no labels
@@ -123,7 +127,8 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     frame = np.broadcast_to(np.arange(len(ep))[:, None], mu.shape)
     filled = ~detected & inside & (grown[frame, mv, mu] > 0) if cfg.fill_weight > 0 else np.zeros_like(detected)
     out = ~detected & far_out & (cfg.out_of_frame_weight > 0)
-    uv = np.where(detected[..., None], det.uv, np.nan_to_num(proj, nan=-1e4, posinf=-1e4, neginf=-1e4))
+    proj_safe = np.nan_to_num(proj, nan=-1e4, posinf=-1e4, neginf=-1e4)
+    uv = np.where(detected[..., None], det.uv, proj_safe) if cfg.label_at == "detection" else proj_safe
     weight = np.where(detected, 1.0, np.where(filled, cfg.fill_weight, np.where(out, cfg.out_of_frame_weight, 0.0))).astype(np.float32)
     if detected.sum() < cfg.min_labels_per_frame * len(ep):
         return None, {**record, "detected": int(detected.sum()), "skipped": "too few detections agree with the pose"}
@@ -227,6 +232,8 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
     """Run (or resume) self-training by pseudo-labels; returns a summary."""
     if not episodes:
         raise InputError("no episodes to self-train on")
+    if cfg.label_at not in ("projection", "detection"):
+        raise InputError(f"unknown label position '{cfg.label_at}': use projection or detection")
     torch.manual_seed(cfg.seed)
     model = load_model(cfg.init)
     robot = load_robot(model.cfg.robot)
@@ -246,11 +253,10 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
     size = network_input_size(model, episodes[0].intrinsics.width, episodes[0].intrinsics.height)
     source = None
     if cfg.source and cfg.source_fraction > 0:
-        source = FrameDataset(list_frames(cfg.source), ks, parts, (model.cfg.input_width, model.cfg.input_height), cfg.augment, cfg.seed)
+        # resized to the episodes' network input (synthesise them at the camera's aspect ratio: `ctrnetx synth --size`)
+        source = FrameDataset(list_frames(cfg.source), ks, parts, size, cfg.augment, cfg.seed)
         if len(source) == 0:
             raise InputError(f"no labelled frames in {cfg.source}; make some with `ctrnetx synth`")
-        if (model.cfg.input_width, model.cfg.input_height) != size:
-            raise InputError(f"the episodes' images give network input {size[0]}x{size[1]}, the source frames {model.cfg.input_width}x{model.cfg.input_height}; mix only frames of one aspect ratio")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rnd, step = 0, 0
     if os.path.exists(ckpt_path):
