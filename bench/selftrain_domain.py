@@ -60,7 +60,9 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=None)
     ap.add_argument("--rounds", type=int, default=3, help="labels: label-and-train rounds")
     ap.add_argument("--source", action="append", default=[], help="labels: labelled synthetic folders mixed in")
+    ap.add_argument("--source-fraction", type=float, default=0.5, help="labels: share of each batch from --source")
     ap.add_argument("--fill-weight", type=float, default=0.0, help="labels: weight of labels for keypoints the teacher missed")
+    ap.add_argument("--refine-rounds", type=int, default=0, help="labels: first rounds whose poses are refined against the masks before labelling")
     ap.add_argument("--label-at", choices=("projection", "detection"), default="projection", help="labels: where a checked keypoint's label sits")
     ap.add_argument("--out-of-frame-weight", type=float, default=1.0, help="labels: weight of 'no peak' outside the image")
     ap.add_argument("--pseudo-label-weight", type=float, default=0.0, help="silhouette: > 0 adds pseudo-labels at refined poses, heads held to the start")
@@ -77,7 +79,7 @@ def main() -> None:
     if args.method == "labels":
         robot = load_robot(robot_ref_of(train_eps[0]))
         episodes = [load_episode(p, robot.joint_names) for p in train_eps]
-        cfg = PseudoLabelConfig(episodes=train_eps, out=args.run, init=args.init, rounds=args.rounds, steps_per_round=args.steps, source=args.source, fill_weight=args.fill_weight, label_at=args.label_at, out_of_frame_weight=args.out_of_frame_weight)
+        cfg = PseudoLabelConfig(episodes=train_eps, out=args.run, init=args.init, rounds=args.rounds, steps_per_round=args.steps, source=args.source, source_fraction=args.source_fraction, fill_weight=args.fill_weight, label_at=args.label_at, refine_rounds=args.refine_rounds, out_of_frame_weight=args.out_of_frame_weight)
         if args.lr:
             cfg.lr = args.lr
         r = selftrain_labels(cfg, episodes)

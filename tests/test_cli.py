@@ -178,4 +178,5 @@ def test_selftrain_errors_are_one_line(good_episode, tmp_path, random_model):
     # an untrained model finds no keypoints that agree with one pose: nothing to learn from
     r = run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r2"), "--init", random_model, "--steps", "1", "--rounds", "1")
     _assert_one_line_error(r, "no episode gave pseudo-labels")
+    assert "no --source given" in r.stdout  # the advice to mix in synthetic frames
     assert os.path.exists(tmp_path / "r2" / "labels_0.json")  # the record of why is kept

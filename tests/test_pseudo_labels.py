@@ -125,3 +125,14 @@ def test_loop_writes_a_model_resumes_and_refuses_other_settings(episode_dir, pan
     assert [x["round"] for x in r2["rounds"]] == [1] and os.path.exists(os.path.join(out, "labels_1.npz"))
     with pytest.raises(InputError, match="other settings"):
         selftrain_labels(dataclasses.replace(cfg, lr=1.0), [ep], progress=False)
+
+
+def test_refinement_that_cannot_run_keeps_the_plain_pose(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, _, _ = _true_detections(ep, panda, np.random.default_rng(5))
+    det.mask_prob = np.zeros_like(det.mask_prob)  # no robot in any mask: nothing to refine against
+    cfg = PseudoLabelConfig(episodes=[], out="unused", out_of_frame_weight=0.0)
+    plain, _ = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg)
+    refined, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg, refine=True)
+    assert rec["refine"]["frames"] == 0
+    assert np.array_equal(plain.weight, refined.weight) and np.allclose(plain.uv, refined.uv)

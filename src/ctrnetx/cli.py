@@ -226,6 +226,8 @@ def selftrain_cmd(
         if len(robots) > 1:
             raise InputError(f"the episodes are of several robots ({', '.join(sorted(robots))}); self-train on one robot's episodes")
         robot = load_robot(robots.pop())
+        if not source:
+            typer.echo("note: no --source given; without synthetic frames mixed in, self-training drifted on the measured domain shift (README)")
         cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, rounds=rounds, steps_per_round=steps, source=[str(s) for s in source or []], seed=seed)
         if lr is not None:
             cfg.lr = lr

@@ -67,6 +67,8 @@ def _collate(batch: list[dict]) -> dict:
 
 
 def keypoint_loss(out, batch: dict, codec: HeatmapCodec, cfg: TrainKeypointsConfig) -> tuple[torch.Tensor, dict]:
+    """Weighted heatmap MSE plus BCE on the robot mask and the parts (targets may be soft) for a
+    `FrameDataset`-style batch; `cfg` gives `heatmap_weight`, `mask_weight`, `part_weight`."""
     hm = out.heatmaps.float()
     h, w = hm.shape[-2:]
     target = codec.encode(batch["uv"], batch["in_frame"], (w, h))
@@ -116,6 +118,14 @@ def validate(model: KeypointNet, loader, codec: HeatmapCodec) -> dict:
     res["mask_iou"] = inter / max(union, 1.0)
     res["part_accuracy"] = part_ok / max(part_n, 1)
     return res
+
+
+def apply_gradients(model: torch.nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float = 5.0) -> None:
+    """One optimiser step on `loss`, gradients clipped to `max_norm` (global L2)."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+    opt.step()
 
 
 def _lr(step: int, cfg: TrainKeypointsConfig) -> float:
@@ -195,10 +205,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 out = model(batch["image"].contiguous(memory_format=torch.channels_last))
             loss, parts = keypoint_loss(out, batch, codec, cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+            apply_gradients(model, opt, loss)
             step += 1
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.4f}", hm=f"{parts['heatmap']:.4f}")

@@ -10,7 +10,8 @@ with a single `T_cam_base`. Each round:
      `label_radius` of its projection gets a target at its projection (weight 1): the pose pools
      all frames, so its projections are more precise than single detections (on shifted-domain
      validation episodes, 3.0 px median error against 5.2 px for the detections themselves);
-     `label_at="detection"` keeps the detection instead;
+     `label_at="detection"` keeps the detection instead; with `refine_rounds`, the pose is first
+     refined against the teacher's masks (render and compare), which measured no better;
    - *filled in* (`fill_weight`): a keypoint the teacher did not find, whose projection lands in
      the frame and inside the teacher's robot mask, gets its projection as the target;
    - *out of frame*: a keypoint projected clearly outside the image is taught "no peak" (weight
@@ -41,7 +42,6 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
@@ -51,10 +51,12 @@ from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
 from ctrnetx.data.io import read_image, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model, save_model
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, run_detection
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, run_detection, used_keypoints
 from ctrnetx.pipeline.detect import Detections, network_input_size
+from ctrnetx.pipeline.refine import refine_pose
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
+from ctrnetx.train.keypoints import apply_gradients, keypoint_loss
 
 
 @dataclass
@@ -74,6 +76,7 @@ class PseudoLabelConfig:
     out_of_frame_margin: float = 0.03  # ... by more than this fraction of the diagonal
     max_episode_error: float = 0.02  # episodes whose median reprojection error exceeds this fraction of the diagonal give no labels
     min_episode_keypoints: int = 20  # ... and those whose pose rests on fewer keypoints
+    refine_rounds: int = 0  # in the first N rounds, each episode's pose is refined against the teacher's masks before labelling; ~30 s per episode, no better on validation episodes (README)
     min_labels_per_frame: float = 4.0  # ... and those where fewer detections per frame agree with the pose (a wrong pose that fits a few keypoints)
     heatmap_weight: float = 100.0
     mask_weight: float = 0.5
@@ -99,13 +102,20 @@ class EpisodeLabels:
     counts: dict
 
 
-def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: PseudoLabelConfig) -> tuple[EpisodeLabels | None, dict]:
+def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: PseudoLabelConfig, refine: bool = False) -> tuple[EpisodeLabels | None, dict]:
     """Pseudo-labels from the teacher's detections `det` and the batch pose they give (see the
-    module doc). Returns `(None, record)` when the episode gives no labels."""
+    module doc); with `refine`, that pose is first refined against the teacher's masks and kept
+    when the silhouettes agree better. Returns `(None, record)` when the episode gives no labels."""
     cal = calibrate_from_detections(ep, robot, keypoint_set, part_names, det, CalibrationConfig(bootstrap=0, reselect=True))
     record: dict = {"episode": ep.root}
     if cal.T_cam_base is None:
         return None, {**record, "skipped": cal.summary.get("reason", "no pose")}
+    T_label = cal.T_cam_base
+    if refine:
+        T_ref, rec = refine_pose(robot, cal.T_cam_base, ep.joints, det.mask_prob, ep.intrinsics, keypoints=used_keypoints(cal, robot, keypoint_set, ep.joints, det))
+        record["refine"] = rec
+        if rec.get("frames") and rec["soft_iou_after"] > rec["soft_iou_before"]:
+            T_label = T_ref
     intr = ep.intrinsics
     diag = float(np.hypot(intr.width, intr.height))
     used = np.array([f["used"] for f in cal.frames], dtype=bool)
@@ -114,7 +124,7 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     if used.sum() < cfg.min_episode_keypoints or err_med > cfg.max_episode_error * diag:
         return None, {**record, "skipped": "too few keypoints agree with one pose"}
     kp3d = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), keypoint_set).numpy()
-    proj, z = project_with_depth(cal.T_cam_base, intr.K, kp3d)
+    proj, z = project_with_depth(T_label, intr.K, kp3d)
     dist = np.linalg.norm(proj - det.uv, axis=-1)
     m = cfg.out_of_frame_margin * diag
     inside = (z > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] < intr.width - 0.5) & (proj[..., 1] >= -0.5) & (proj[..., 1] < intr.height - 0.5)
@@ -183,18 +193,6 @@ class PseudoLabelDataset(torch.utils.data.Dataset):
             "parts": torch.from_numpy(lab.parts[i].copy()),
             "scale": torch.tensor([sx, sy], dtype=torch.float32),
         }
-
-
-def pseudo_label_loss(out, batch: dict, codec: HeatmapCodec, cfg: PseudoLabelConfig) -> tuple[torch.Tensor, dict]:
-    """Weighted heatmap MSE plus soft BCE on mask and parts (`FrameDataset`-style batch)."""
-    hm = out.heatmaps.float()
-    h, w = hm.shape[-2:]
-    target = codec.encode(batch["uv"], batch["in_frame"], (w, h))
-    per_kp = ((hm - target) ** 2).mean((-2, -1))
-    l_hm = (per_kp * batch["weight"]).sum(1).mean() * cfg.heatmap_weight
-    l_mask = F.binary_cross_entropy_with_logits(out.mask_logits.float(), F.interpolate(batch["mask"], size=(h, w), mode="area"))
-    l_part = F.binary_cross_entropy_with_logits(out.part_logits.float(), batch["parts"])
-    return l_hm + cfg.mask_weight * l_mask + cfg.part_weight * l_part, {"heatmap": l_hm.item(), "mask": l_mask.item(), "part": l_part.item()}
 
 
 def _save_labels(path: str, labels: list[EpisodeLabels | None]) -> None:
@@ -279,7 +277,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
             labels, records = [], []
             for ep in tqdm(episodes, desc=f"round {rnd + 1}: pseudo-labels", unit="episode", disable=None if progress else True):
                 det = run_detection(model, ep, CalibrationConfig(), progress=False)
-                lab, rec = label_episode(ep, robot, ks, parts, det, cfg)
+                lab, rec = label_episode(ep, robot, ks, parts, det, cfg, refine=rnd < cfg.refine_rounds)
                 labels.append(lab)
                 records.append(rec)
             _save_labels(labels_path, labels)
@@ -299,11 +297,8 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
                 b2 = _batches(source, n_src, rng)
                 batch = {k: torch.cat([batch[k], b2[k]]) for k in ("image", "uv", "in_frame", "weight", "mask", "parts")}
             out = model(batch["image"].contiguous(memory_format=torch.channels_last))
-            loss, parts_loss = pseudo_label_loss(out, batch, codec, cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+            loss, parts_loss = keypoint_loss(out, batch, codec, cfg)  # soft mask and part targets from the teacher
+            apply_gradients(model, opt, loss)
             step += 1
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.4f}")
