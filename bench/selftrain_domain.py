@@ -60,7 +60,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=None)
     ap.add_argument("--rounds", type=int, default=3, help="labels: label-and-train rounds")
     ap.add_argument("--source", action="append", default=[], help="labels: labelled synthetic folders mixed in")
-    ap.add_argument("--source-fraction", type=float, default=0.5, help="labels: share of each batch from --source")
+    ap.add_argument("--source-fraction", type=float, default=0.875, help="labels: share of each batch from --source")
     ap.add_argument("--fill-weight", type=float, default=0.0, help="labels: weight of labels for keypoints the teacher missed")
     ap.add_argument("--refine-rounds", type=int, default=0, help="labels: first rounds whose poses are refined against the masks before labelling")
     ap.add_argument("--label-at", choices=("projection", "detection"), default="projection", help="labels: where a checked keypoint's label sits")

@@ -136,3 +136,18 @@ def test_refinement_that_cannot_run_keeps_the_plain_pose(episode_dir, panda):
     refined, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg, refine=True)
     assert rec["refine"]["frames"] == 0
     assert np.array_equal(plain.weight, refined.weight) and np.allclose(plain.uv, refined.uv)
+
+
+def test_synthetic_frames_mix_into_batches_and_the_fraction_is_checked(episode_dir, panda, tmp_path):
+    ep = load_episode(episode_dir, panda.joint_names)
+    src = str(tmp_path / "src")
+    generate(SynthJob(src, 4, seed=5, workers=1), config_from_options("full", 320, 240, 1), progress=False)
+    cfg = PseudoLabelConfig(episodes=[episode_dir], out=str(tmp_path / "run"), rounds=1, steps_per_round=1, batch_size=2, min_labels_per_frame=1.0, min_episode_keypoints=6, source=[src])
+    r = selftrain_labels(cfg, [ep], progress=False)
+    if r["rounds"][0]["episodes_labelled"] == 0:
+        pytest.skip("the built-in model found no pose on this episode")
+    assert os.path.exists(os.path.join(cfg.out, "model.safetensors"))
+    with pytest.raises(InputError, match="source fraction"):
+        selftrain_labels(dataclasses.replace(cfg, out=str(tmp_path / "run2"), source_fraction=1.0), [ep], progress=False)
+    with pytest.raises(InputError, match="no labelled frames|not a synthetic dataset"):
+        selftrain_labels(dataclasses.replace(cfg, out=str(tmp_path / "run3"), source=[str(tmp_path)]), [ep], progress=False)

@@ -12,8 +12,9 @@ with a single `T_cam_base`. Each round:
      validation episodes, 3.0 px median error against 5.2 px for the detections themselves);
      `label_at="detection"` keeps the detection instead; with `refine_rounds`, the pose is first
      refined against the teacher's masks (render and compare), which measured no better;
-   - *filled in* (`fill_weight`): a keypoint the teacher did not find, whose projection lands in
-     the frame and inside the teacher's robot mask, gets its projection as the target;
+   - *filled in* (`fill_weight`, off by default: worse on validation episodes): a keypoint the
+     teacher did not find, whose projection lands in the frame and inside the teacher's robot
+     mask, gets its projection as the target;
    - *out of frame*: a keypoint projected clearly outside the image is taught "no peak" (weight
      `out_of_frame_weight`), which is what partial views need;
    - every other keypoint gets no loss.
@@ -22,8 +23,8 @@ with a single `T_cam_base`. Each round:
    detections per frame agree with it give no labels;
 3. the student learns those labels on strongly augmented copies of the frames (the pre-training
    augmentations: geometry, colour, blur, noise, occluders), with the teacher's robot mask and
-   part probabilities as soft targets, optionally mixed with labelled synthetic frames of the
-   pre-training domain (`source`), which keeps it from forgetting.
+   part probabilities as soft targets, mixed with labelled synthetic frames of the pre-training
+   domain (`source`; without them the model drifted on the measured domain shift, README).
 
 No ground truth is read and no checkpoint is chosen by a score: the run's result is its last
 model. Report accuracy on other episodes than the ones trained on (the model's metadata lists them).
@@ -82,7 +83,7 @@ class PseudoLabelConfig:
     mask_weight: float = 0.5
     part_weight: float = 0.2
     source: list[str] = field(default_factory=list)  # labelled synthetic dataset folders mixed in (pre-training domain)
-    source_fraction: float = 0.5  # share of each batch from `source`
+    source_fraction: float = 0.875  # share of each batch from `source` (validation episodes: 0 drifted; 0.5 < 0.75 < 0.875)
     seed: int = 0
     checkpoint_every: int = 50
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -215,7 +216,7 @@ def _collate(batch: list[dict]) -> dict:
     return {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
 
 
-def _batches(dataset, n: int, rng: np.random.Generator):
+def _random_batch(dataset, n: int, rng: np.random.Generator) -> dict:
     """`n` random items of `dataset` as one batch."""
     return _collate([dataset[int(i)] for i in rng.choice(len(dataset), size=n, replace=len(dataset) < n)])
 
@@ -230,6 +231,8 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
     """Run (or resume) self-training by pseudo-labels; returns a summary."""
     if not episodes:
         raise InputError("no episodes to self-train on")
+    if not 0.0 <= cfg.source_fraction < 1.0:
+        raise InputError(f"source fraction must be in [0, 1), got {cfg.source_fraction}: some of every batch must be the episodes' frames")
     if cfg.label_at not in ("projection", "detection"):
         raise InputError(f"unknown label position '{cfg.label_at}': use projection or detection")
     torch.manual_seed(cfg.seed)
@@ -265,7 +268,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
     codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
     meta = {"selftrain_episodes": mine["episodes"], "init": cfg.init or "built-in", "method": "labels"}
-    n_src = int(round(cfg.batch_size * cfg.source_fraction)) if source is not None else 0
+    n_src = min(cfg.batch_size - 1, int(round(cfg.batch_size * cfg.source_fraction))) if source is not None else 0
     t0 = time.time()
     summary_rounds = []
     while rnd < cfg.rounds:
@@ -291,10 +294,10 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
         while step < cfg.steps_per_round:
             rng = np.random.default_rng([cfg.seed, rnd, step])
             target.epoch = step
-            batch = _batches(target, cfg.batch_size - n_src, rng)
+            batch = _random_batch(target, cfg.batch_size - n_src, rng)
             if n_src:
                 source.epoch = rnd * cfg.steps_per_round + step
-                b2 = _batches(source, n_src, rng)
+                b2 = _random_batch(source, n_src, rng)
                 batch = {k: torch.cat([batch[k], b2[k]]) for k in ("image", "uv", "in_frame", "weight", "mask", "parts")}
             out = model(batch["image"].contiguous(memory_format=torch.channels_last))
             loss, parts_loss = keypoint_loss(out, batch, codec, cfg)  # soft mask and part targets from the teacher
