@@ -17,7 +17,7 @@ from ctrnetx.data.frames import FrameDataset, list_frames
 from ctrnetx.models.inference import inference_model
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.detect import network_input_size
-from ctrnetx.train.keypoints import _collate, validate
+from ctrnetx.train.keypoints import collate_frames, validate
 
 
 def main() -> None:
@@ -31,7 +31,7 @@ def main() -> None:
     cfg = model.cfg
     files = list_frames(args.data)[: args.frames]
     ds = FrameDataset(files, cfg.keypoint_set, list(cfg.part_names), (cfg.input_width, cfg.input_height), None)
-    loader = torch.utils.data.DataLoader(ds, batch_size=16, collate_fn=_collate)
+    loader = torch.utils.data.DataLoader(ds, batch_size=16, collate_fn=collate_frames)
     res = validate(model, loader, HeatmapCodec(cfg.stride, cfg.sigma_px))
     print(f"held-out frames: {len(ds)}   visible keypoints: {res['dark']['n']}")
     print(f"{'decoder':>12} {'median px':>9} {'mean px':>8} {'PCK@2':>6} {'PCK@5':>6}")

@@ -121,7 +121,11 @@ def test_loop_writes_a_model_resumes_and_refuses_other_settings(episode_dir, pan
     before = load_model(None).state_dict()["heatmap_head.weight"]
     after = load_model(os.path.join(out, "model.safetensors")).state_dict()["heatmap_head.weight"]
     assert not torch.equal(before, after)
+    with open(os.path.join(out, "metrics.jsonl"), "a") as f:  # a step logged after the last checkpoint, then a crash
+        f.write(json.dumps({"round": 1, "step": 5, "lost": True}) + "\n")
     r2 = selftrain_labels(dataclasses.replace(cfg, rounds=2), [ep], progress=False)  # resumes: one more round
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        assert not any(json.loads(line).get("lost") for line in f)
     assert [x["round"] for x in r2["rounds"]] == [1] and os.path.exists(os.path.join(out, "labels_1.npz"))
     with pytest.raises(InputError, match="other settings"):
         selftrain_labels(dataclasses.replace(cfg, lr=1.0), [ep], progress=False)

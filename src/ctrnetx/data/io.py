@@ -19,6 +19,16 @@ def write_atomic_bytes(path: str, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def keep_jsonl_records(path: str, keep) -> None:
+    """Rewrite the JSON-lines file `path` (atomically) with only the records for which
+    `keep(record)` is true; a missing file is left missing. Resumed runs drop the steps they redo."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = [line for line in f if line.strip() and keep(json.loads(line))]
+    write_atomic_bytes(path, "".join(lines).encode())
+
+
 def write_json(path: str, obj, compact: bool = False) -> None:
     """Write JSON atomically; `compact` writes one line (several times faster for large records)."""
     text = json.dumps(obj, separators=(",", ":")) if compact else json.dumps(obj, indent=1)

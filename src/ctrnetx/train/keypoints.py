@@ -62,7 +62,8 @@ class TrainKeypointsConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
-def _collate(batch: list[dict]) -> dict:
+def collate_frames(batch: list[dict]) -> dict:
+    """Stack `FrameDataset`-style items into one batch (a dict of tensors with a leading batch axis)."""
     return {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
 
 
@@ -181,7 +182,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
         step, best = int(ck["step"]), float(ck["best"])
     train_ds = FrameDataset(train_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), cfg.augment, cfg.seed, cfg.occluded_weight)
     val_ds = FrameDataset(val_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), None)
-    val_loader = torch.utils.data.DataLoader(val_ds, batch_size=16, collate_fn=_collate)
+    val_loader = torch.utils.data.DataLoader(val_ds, batch_size=16, collate_fn=collate_frames)
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
     bar = tqdm(total=cfg.steps, initial=step, desc="train keypoints", unit="step", disable=not progress)
     last_val: dict = {}
@@ -191,7 +192,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
         train_ds.epoch = step // max(1, len(train_ds) // cfg.batch_size)
         gen = torch.Generator().manual_seed(cfg.seed * 1000 + train_ds.epoch)
         loader = torch.utils.data.DataLoader(
-            train_ds, batch_size=cfg.batch_size, shuffle=True, generator=gen, drop_last=True, collate_fn=_collate,
+            train_ds, batch_size=cfg.batch_size, shuffle=True, generator=gen, drop_last=True, collate_fn=collate_frames,
             num_workers=cfg.loader_workers, persistent_workers=False,
         )
         skip = step % max(1, len(train_ds) // cfg.batch_size)

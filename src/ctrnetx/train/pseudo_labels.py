@@ -49,7 +49,7 @@ from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.augment import AugmentConfig, augment_sample
 from ctrnetx.data.episode import Episode
 from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
-from ctrnetx.data.io import read_image, write_json
+from ctrnetx.data.io import keep_jsonl_records, read_image, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model, save_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, run_detection, used_keypoints
@@ -57,7 +57,7 @@ from ctrnetx.pipeline.detect import Detections, network_input_size
 from ctrnetx.pipeline.refine import refine_pose
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
-from ctrnetx.train.keypoints import apply_gradients, keypoint_loss
+from ctrnetx.train.keypoints import apply_gradients, collate_frames, keypoint_loss
 
 
 @dataclass
@@ -212,13 +212,9 @@ def _load_labels(path: str, n: int) -> list[EpisodeLabels | None]:
         return [EpisodeLabels(*(z[f"{j}_{f}"] for f in ("uv", "weight", "in_frame", "mask", "parts")), {}) if f"{j}_uv" in z else None for j in range(n)]
 
 
-def _collate(batch: list[dict]) -> dict:
-    return {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
-
-
 def _random_batch(dataset, n: int, rng: np.random.Generator) -> dict:
     """`n` random items of `dataset` as one batch."""
-    return _collate([dataset[int(i)] for i in rng.choice(len(dataset), size=n, replace=len(dataset) < n)])
+    return collate_frames([dataset[int(i)] for i in rng.choice(len(dataset), size=n, replace=len(dataset) < n)])
 
 
 def _config_dict(cfg: PseudoLabelConfig) -> dict:
@@ -267,6 +263,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
         rnd, step = int(ck["round"]), int(ck["step"])
     codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
+    keep_jsonl_records(metrics_path, lambda r: (r["round"], r["step"]) <= (rnd, step))  # steps after the checkpoint are redone
     meta = {"selftrain_episodes": mine["episodes"], "init": cfg.init or "built-in", "method": "labels"}
     n_src = min(cfg.batch_size - 1, int(round(cfg.batch_size * cfg.source_fraction))) if source is not None else 0
     t0 = time.time()

@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
-from ctrnetx.data.io import read_image, read_mask, write_json
+from ctrnetx.data.io import keep_jsonl_records, read_image, read_mask, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.geometry.pnp_torch import gauss_newton_pnp, reprojection_residuals
 from ctrnetx.models.keypoint_net import KeypointNet
@@ -249,17 +249,6 @@ def keeps_pose(record: dict, width: int, height: int, cfg: SelfTrainConfig) -> b
     return err is not None and err < cfg.keep_pose_below * float(np.hypot(width, height))
 
 
-def _truncate_metrics(path: str, step: int) -> None:
-    if not os.path.exists(path):
-        return
-    with open(path) as f:
-        keep = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.writelines(keep)
-    os.replace(tmp, path)
-
-
 def _freeze_batchnorm(model: KeypointNet) -> None:
     """Keep BatchNorm statistics and affine terms fixed: steps see a few frames of one episode."""
     for m in model.modules():
@@ -319,7 +308,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
             if states[int(i)] is not None:
                 states[int(i)].T_pseudo = T
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
-    _truncate_metrics(metrics_path, step)  # steps after the checkpoint are redone
+    keep_jsonl_records(metrics_path, lambda r: r["step"] <= step)  # steps after the checkpoint are redone
     bar = tqdm(total=cfg.steps, initial=step, desc="self-train", unit="step", disable=None if progress else True)
     t0 = time.time()
     meta = {"selftrain_episodes": [os.path.abspath(p) for p in cfg.episodes], "init": cfg.init or "built-in"}
