@@ -95,3 +95,21 @@ def test_folded_batchnorm_gives_the_same_outputs_and_follows_weight_changes():
     with torch.no_grad():
         net.heatmap_head.weight.add_(1.0)
     assert inference_model(net) is not first
+
+
+def test_detector_geometry_sidecar(tmp_path):
+    import json
+
+    from ctrnetx.errors import InputError
+    from ctrnetx.models.store import default_model_path, detector_geometry, load_model
+
+    src = default_model_path()
+    path = str(tmp_path / "m.safetensors")
+    with open(src, "rb") as f, open(path, "wb") as g:
+        g.write(f.read())
+    assert load_model(path).geometry == {}
+    (tmp_path / "m.geometry.json").write_text(json.dumps({"keypoint_shrink": 0.7}))
+    assert load_model(path).geometry["keypoint_shrink"] == 0.7
+    (tmp_path / "m.geometry.json").write_text(json.dumps({"keypoint_shrink": "big"}))
+    with pytest.raises(InputError, match="keypoint_shrink"):
+        detector_geometry(path)

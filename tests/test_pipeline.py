@@ -76,3 +76,42 @@ def test_combine_poses_ignores_an_outlier_frame():
     bad[:3, 3] += [0.5, 0, 0]
     Ts = [T.copy() for _ in range(5)] + [bad]
     assert np.allclose(combine_poses(Ts), T)
+
+
+def _projections(ep, T, pts):
+    c = pts @ T[:3, :3].T + T[:3, 3]
+    return np.stack([ep.intrinsics.fx * c[..., 0] / c[..., 2] + ep.intrinsics.cx, ep.intrinsics.fy * c[..., 1] / c[..., 2] + ep.intrinsics.cy], -1)
+
+
+def test_keypoint_shrink_undoes_a_detector_that_pulls_keypoints_inwards(episode_dir, panda):
+    """Detections at the projections of keypoints halfway to their link's centroid: with
+    keypoint_shrink=0.5 the pose is exact again, with 1.0 (points on the mesh) it is not."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 0.0, 0.0)
+    shrunk = panda.keypoints(torch.as_tensor(ep.joints), "ctrnetx", shrink=0.5).numpy()
+    det.uv = _projections(ep, T_true, shrunk)
+    errs = {}
+    for s in (0.5, 1.0):
+        cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, keypoint_shrink=s))
+        errs[s] = episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["translation_m"]
+        assert cal.summary["keypoint_shrink"] == s
+    assert errs[0.5] < 1e-4
+    assert errs[1.0] > 20 * max(errs[0.5], 1e-4)
+
+
+def test_keypoint_bootstrap_sees_a_bias_shared_by_each_keypoint_type(episode_dir, panda):
+    """A constant 2D offset per keypoint type (as a biased detector gives) is invisible to the
+    Jacobian and to the frame bootstrap, not to the keypoint-type bootstrap: the reported sigma
+    grows to the size of the error it causes."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 0.3, 0.0)
+    rng = np.random.default_rng(3)
+    det.uv = det.uv + rng.normal(0, 4.0, (1, det.uv.shape[1], 2))  # (1, K, 2): same offset in every frame
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=40))
+    u = cal.summary["uncertainty"]
+    err = episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["translation_m"]
+    assert u["keypoint_bootstrap_std_translation_m"] > 3 * u["std_translation_m"]
+    assert u["keypoint_bootstrap_std_translation_m"] > 3 * u["bootstrap_std_translation_m"]
+    assert u["sigma_translation_m"] > 0.3 * err

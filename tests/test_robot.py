@@ -124,3 +124,18 @@ def test_include_of_an_unknown_set_is_refused():
     spec = {"keypoint_sets": {"a": {"include": ["nope"]}}}
     with pytest.raises(InputError, match="includes 'nope'"):
         robot_from_urdf_model(parse_urdf(TWO_LINK), spec)
+
+
+def test_shrunk_keypoints_move_towards_the_link_centroid(panda):
+    q = torch.zeros(1, panda.num_joints, dtype=torch.float64)
+    on_mesh = panda.keypoints(q, "ctrnetx")
+    centre = panda.keypoints(q, "ctrnetx", shrink=0.0)
+    half = panda.keypoints(q, "ctrnetx", shrink=0.5)
+    assert torch.allclose(half, 0.5 * (on_mesh + centre), atol=1e-9)
+    kps = panda.keypoint_set("ctrnetx")
+    base = [i for i, ln in enumerate(kps.links) if ln == "panda_link0"]
+    # every base keypoint collapses onto one point, the base mesh's centroid (inside its bounding box)
+    assert torch.allclose(centre[0, base], centre[0, base[:1]].expand(len(base), 3), atol=1e-9)
+    assert not torch.allclose(on_mesh[0, base], centre[0, base], atol=1e-3)
+    c = panda.link_centroid("panda_link0")
+    assert np.all(np.abs(c) < 0.3)

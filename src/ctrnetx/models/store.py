@@ -56,7 +56,32 @@ def load_model(path: str | None = None, robot: str = "panda") -> KeypointNet:
     if missing or unexpected:
         raise InputError(f"model {path} does not match the network (missing {missing[:3]}, unexpected {unexpected[:3]})")
     model.eval()
+    model.geometry = detector_geometry(path, robot)  # measured detector properties (may be {})
     return model
+
+
+def detector_geometry_path(model_path: str | None, robot: str = "panda") -> str:
+    """The sidecar `MODEL.geometry.json` beside a model file (the built-in model's when None)."""
+    path = model_path or default_model_path(robot)
+    return (path[: -len(".safetensors")] if path.endswith(".safetensors") else path) + ".geometry.json"
+
+
+def detector_geometry(model_path: str | None, robot: str = "panda") -> dict:
+    """Measured geometric properties of a detector, e.g. `keypoint_shrink` (where it places surface
+    keypoints relative to their link's centroid, see `Robot.keypoints`), from the sidecar JSON
+    written by `bench/keypoint_shrink.py --write`; `{}` when the model has none."""
+    path = detector_geometry_path(model_path, robot)
+    if not os.path.exists(path):
+        return {}
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"cannot read {path}: {e}; delete it or write it again with bench/keypoint_shrink.py --write") from None
+    shrink = data.get("keypoint_shrink", 1.0)
+    if not isinstance(shrink, (int, float)) or not 0.0 <= shrink <= 1.5:
+        raise InputError(f"{path}: keypoint_shrink must be a number in [0, 1.5], got {shrink!r}")
+    return data
 
 
 def model_metadata(path: str) -> dict:
@@ -67,4 +92,4 @@ def model_metadata(path: str) -> dict:
     return {k: json.loads(v) for k, v in meta.items()}
 
 
-__all__ = ["default_model_path", "load_model", "model_metadata", "save_model"]
+__all__ = ["default_model_path", "detector_geometry", "detector_geometry_path", "load_model", "model_metadata", "save_model"]

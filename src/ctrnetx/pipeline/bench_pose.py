@@ -33,6 +33,7 @@ from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.calibrate import (
     CalibrationConfig,
     calibrate_from_detections,
+    resolve_config,
     run_detection,
 )
 from ctrnetx.pipeline.detect import Detections
@@ -98,8 +99,8 @@ def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str |
                 t0 = time.perf_counter()
                 dets[dec] = run_detection(model, ep, CalibrationConfig(decoder=dec), progress=False)
                 timing.setdefault(f"detect-{dec}", []).append((time.perf_counter() - t0) / len(ep))
-            runs = {name: (dets[v["decoder"]], CalibrationConfig(bootstrap=0, **v)) for name, v in VARIANTS.items()}
-            runs["oracle"] = (_oracle(ep, gt, robot, kp_set, 1.5, rng), CalibrationConfig(mode="batch", visibility="none", bootstrap=0, confidence_threshold=0.5))
+            runs = {name: (dets[v["decoder"]], resolve_config(CalibrationConfig(bootstrap=0, **v), model)) for name, v in VARIANTS.items()}
+            runs["oracle"] = (_oracle(ep, gt, robot, kp_set, 1.5, rng), CalibrationConfig(mode="batch", visibility="none", bootstrap=0, confidence_threshold=0.5, keypoint_shrink=1.0))
             for name, (det, cfg) in runs.items():
                 t0 = time.perf_counter()
                 cal = calibrate_from_detections(ep, robot, kp_set, list(model.cfg.part_names), det, cfg)

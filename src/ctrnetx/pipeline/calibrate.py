@@ -10,7 +10,7 @@ and from a bootstrap over frames.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import cv2
 import numpy as np
@@ -45,6 +45,9 @@ class CalibrationConfig:
     batch_size: int = 8
     refine: bool = False  # render-and-compare refinement against the predicted masks (slow)
     refine_steps: int = 100  # its optimiser steps
+    # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
+    # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
+    keypoint_shrink: float | None = None
 
 
 @dataclass
@@ -145,32 +148,68 @@ def combine_poses(Ts: list[np.ndarray]) -> np.ndarray:
     return T
 
 
-def _bootstrap(T, kp3d, uv, conf, used, K, dist, n, seed=0) -> dict:
-    """Spread of the batch estimate when frames are resampled with replacement."""
-    frames = np.nonzero(used.any(1))[0]
-    if n <= 0 or len(frames) < 2:
-        return {}
+def _bootstrap(T, kp3d, uv, conf, used, K, dist, n, by: str, seed=0) -> tuple[float, float] | None:
+    """Spread (translation m, rotation deg; square root of the covariance trace) of the batch
+    estimate when the used observations are resampled in clusters: `by="frame"` draws frames with
+    replacement, `by="keypoint"` draws keypoint types (columns of `used (T, K)`). Errors that a
+    keypoint type shares over the whole episode (a detector bias) move every observation of it
+    together, so only the keypoint bootstrap sees them. None when there are fewer than 3 clusters."""
+    axis = 0 if by == "frame" else 1
+    clusters = np.nonzero(used.any(1 - axis))[0]
+    if n <= 0 or len(clusters) < 3:
+        return None
     rng = np.random.default_rng(seed)
     rvec0 = cv2.Rodrigues(T[:3, :3])[0].reshape(3)
+    obj, img, w0 = kp3d[used], uv[used], conf[used]
+    member = np.nonzero(used)[axis]  # cluster index of each used observation
     ts, rs = [], []
     for _ in range(n):
-        pick = rng.choice(frames, size=len(frames), replace=True)
-        sel_o = np.concatenate([kp3d[f][used[f]] for f in pick])
-        sel_i = np.concatenate([uv[f][used[f]] for f in pick])
-        sel_w = np.concatenate([conf[f][used[f]] for f in pick])
-        rv, tv, _, _ = refine_weighted(sel_o, sel_i, K, rvec0, T[:3, 3], sel_w, dist, iterations=10)
+        counts = np.bincount(rng.choice(clusters, size=len(clusters), replace=True), minlength=used.shape[axis])
+        w = w0 * counts[member]
+        keep = w > 0
+        if keep.sum() < 6:
+            continue
+        rv, tv, _, _ = refine_weighted(obj[keep], img[keep], K, rvec0, T[:3, 3], w[keep], dist, iterations=10)
         ts.append(tv)
         rs.append(rv)
+    if len(ts) < 3:
+        return None
     ts, rs = np.array(ts), np.array(rs)
-    return {
-        "bootstrap_std_translation_m": float(np.sqrt(np.trace(np.cov(ts.T)))),
-        "bootstrap_std_rotation_deg": float(np.degrees(np.sqrt(np.trace(np.cov(rs.T))))),
-        "bootstrap_samples": int(n),
-    }
+    return float(np.sqrt(np.trace(np.cov(ts.T)))), float(np.degrees(np.sqrt(np.trace(np.cov(rs.T)))))
+
+
+def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: int) -> dict:
+    """1-sigma of the batch estimate: the PnP Jacobian's (independent pixel noise only), a frame
+    bootstrap and a keypoint-type bootstrap; `sigma_*` combines the two bootstraps in quadrature
+    (falling back to the Jacobian's when they cannot be drawn) and is the figure to report."""
+    out = {"std_translation_m": result.std_translation_m(), "std_rotation_deg": result.std_rotation_deg()}
+    frame = _bootstrap(T, kp3d, uv, conf, used, K, dist, samples, "frame")
+    kind = _bootstrap(T, kp3d, uv, conf, used, K, dist, samples, "keypoint", seed=1)
+    if frame:
+        out["bootstrap_std_translation_m"], out["bootstrap_std_rotation_deg"] = frame
+    if kind:
+        out["keypoint_bootstrap_std_translation_m"], out["keypoint_bootstrap_std_rotation_deg"] = kind
+    parts = [b for b in (frame, kind) if b]
+    if parts:
+        out["sigma_translation_m"] = float(np.sqrt(sum(b[0] ** 2 for b in parts)))
+        out["sigma_rotation_deg"] = float(np.sqrt(sum(b[1] ** 2 for b in parts)))
+        out["bootstrap_samples"] = int(samples)
+    else:
+        out["sigma_translation_m"], out["sigma_rotation_deg"] = out["std_translation_m"], out["std_rotation_deg"]
+    return out
+
+
+def resolve_config(cfg: CalibrationConfig, model: KeypointNet) -> CalibrationConfig:
+    """`cfg` with the settings left to the model (`keypoint_shrink=None`) filled in from the
+    model's measured geometry (`load_model` attaches it), 1.0 when it has none."""
+    if cfg.keypoint_shrink is not None:
+        return cfg
+    return replace(cfg, keypoint_shrink=float(getattr(model, "geometry", {}).get("keypoint_shrink", 1.0)))
 
 
 def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: CalibrationConfig, progress: bool = True) -> Calibration:
     """Estimate `T_cam_base` for an episode (see the module docstring)."""
+    cfg = resolve_config(cfg, model)
     if cfg.mode not in MODES:
         raise InputError(f"unknown mode '{cfg.mode}': use batch or single")
     source, adapters = parse_source(cfg.visibility)
@@ -214,13 +253,14 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     dist = episode.distortion
     w, h = intr.width, intr.height
     thr = cfg.reprojection_threshold * float(np.hypot(w, h))
-    kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name).numpy()
+    shrink = 1.0 if cfg.keypoint_shrink is None else float(cfg.keypoint_shrink)
+    kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name, shrink=shrink).numpy()
     thr_parts = part_thresholds if part_thresholds is not None else cfg.part_threshold
     vis = decide(source, part_names, det.part_prob, list(kps.parts), det.confidence, thr_parts, cfg.confidence_threshold)
     T_frames: list[np.ndarray | None] = [None] * len(episode)
     reasons: list[str | None] = [None] * len(episode)
     used = np.zeros_like(vis.keypoint_ok)
-    summary: dict = {"mode": cfg.mode, "visibility": cfg.visibility, "decoder": cfg.decoder}
+    summary: dict = {"mode": cfg.mode, "visibility": cfg.visibility, "decoder": cfg.decoder, "keypoint_shrink": shrink}
     T_final: np.ndarray | None = None
     result: PnPResult | None = None
     if cfg.mode == "batch":
@@ -235,11 +275,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             T_final = result.T_cam_obj
             used = np.zeros_like(use)
             used[use] = result.inliers
-            summary["uncertainty"] = {
-                "std_translation_m": result.std_translation_m(),
-                "std_rotation_deg": result.std_rotation_deg(),
-                **_bootstrap(T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap),
-            }
+            summary["uncertainty"] = uncertainty(result, T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap)
         else:
             summary["reason"] = result.reason
     else:

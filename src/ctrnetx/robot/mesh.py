@@ -83,3 +83,12 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 
         chosen.append(i)
         dist = np.minimum(dist, np.linalg.norm(pts - pts[i], axis=1))
     return pts[chosen]
+
+
+def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted centroid `(3,)` of a triangle mesh's surface (same units as `vertices`)."""
+    tri = vertices[faces]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if area.sum() <= 0:
+        return vertices.mean(0)
+    return (tri.mean(1) * area[:, None]).sum(0) / area.sum()

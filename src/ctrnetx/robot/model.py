@@ -65,6 +65,7 @@ class Robot:
     home_joint_values: tuple[float, ...] | None = None  # a typical working pose (rad), for sampling
     link_names: tuple[str, ...] = field(init=False)
     _joint_order: list = field(init=False, repr=False)
+    _centroids: dict = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         children: dict[str, list] = {}
@@ -217,18 +218,45 @@ class Robot:
             self._built_sets[set_name] = self.keypoint_set_builders[set_name]()
         return self._built_sets[set_name]
 
-    def keypoints(self, q, set_name: str, extra_joints: dict[str, float] | None = None, T_base_link: torch.Tensor | None = None) -> torch.Tensor:
+    def keypoints(self, q, set_name: str, extra_joints: dict[str, float] | None = None, T_base_link: torch.Tensor | None = None, shrink: float = 1.0) -> torch.Tensor:
         """3D keypoints in the base frame, `(B, K, 3)` (m), for joint values `(B, J)`.
 
-        Pass a precomputed `T_base_link` `(B, L, 4, 4)` to skip FK.
+        Pass a precomputed `T_base_link` `(B, L, 4, 4)` to skip FK. `shrink < 1` moves each
+        keypoint towards its link's mesh centroid `c` (link frame: `c + shrink * (p - c)`): where a
+        detector that pulls surface keypoints inside the link's outline places them.
         """
         kps = self.keypoint_set(set_name)
         if T_base_link is None:
             T_base_link = self.forward_kinematics(q, extra_joints)
         idx = torch.tensor([self._link_index[ln] for ln in kps.links], device=T_base_link.device)
         T = T_base_link[:, idx]  # (B, K, 4, 4)
-        off = torch.as_tensor(kps.offsets, dtype=T.dtype, device=T.device)
+        offsets = kps.offsets
+        if shrink != 1.0:
+            centre = np.stack([self._centroid(ln, off) for ln, off in zip(kps.links, kps.offsets)])
+            offsets = centre + shrink * (kps.offsets - centre)
+        off = torch.as_tensor(offsets, dtype=T.dtype, device=T.device)
         return (T[..., :3, :3] @ off.unsqueeze(-1)).squeeze(-1) + T[..., :3, 3]
+
+    def _centroid(self, link: str, fallback: np.ndarray) -> np.ndarray:
+        if link not in self._centroids:
+            self._centroids[link] = self.link_centroid(link)
+        c = self._centroids[link]
+        return fallback if c is None else c
+
+    def link_centroid(self, link: str) -> np.ndarray | None:
+        """Area-weighted centroid `(3,)` m of a link's visual meshes in the link frame; None for a
+        link without meshes."""
+        from ctrnetx.robot.mesh import load_mesh, surface_centroid
+
+        sums, total = np.zeros(3), 0.0
+        for vm in self.meshes(link):
+            v, f = load_mesh(vm.filename)
+            v = (v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3]
+            tri = v[f]
+            area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+            sums += surface_centroid(v, f) * area
+            total += area
+        return sums / total if total > 0 else None
 
     def meshes(self, link: str) -> list[VisualMesh]:
         """Visual meshes of a link (file, `T_link_mesh`, scale), for rendering."""

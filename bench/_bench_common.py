@@ -1,0 +1,90 @@
+"""Helpers shared by the benchmark scripts: cached detections and the 2D error of detections
+against the projections of a reference pose."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+
+import numpy as np
+import torch
+
+from ctrnetx.data.episode import Episode
+from ctrnetx.models.store import default_model_path
+from ctrnetx.pipeline.calibrate import CalibrationConfig, project_with_depth, run_detection
+from ctrnetx.pipeline.detect import Detections
+
+
+def episode_name(path: str) -> str:
+    """`dataset/episode` for episodes inside a dataset folder, else the folder's name."""
+    parts = os.path.normpath(os.path.abspath(path)).split(os.sep)
+    if len(parts) >= 3 and parts[-2] == "episodes":
+        return f"{parts[-3]}/{parts[-1]}"
+    return parts[-1]
+
+
+def _cache_key(model_path: str | None, episode_dir: str, cfg: CalibrationConfig) -> str:
+    path = model_path or default_model_path()
+    with open(path, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()[:16]
+    fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}|{getattr(cfg, 'detect_scale', 1.0)}|{getattr(cfg, 'zoom', False)}"
+    return hashlib.sha256(fields.encode()).hexdigest()[:20]
+
+
+def cached_detections(model, model_path: str | None, episode: Episode, episode_dir: str, cfg: CalibrationConfig, cache: str | None) -> tuple[Detections, float | None]:
+    """The episode's detections, from `cache` when there; returns them and the seconds detection
+    took (None when read from the cache)."""
+    file = os.path.join(cache, _cache_key(model_path, episode_dir, cfg) + ".npz") if cache else None
+    if file and os.path.exists(file):
+        z = np.load(file)
+        return Detections(z["uv"], z["confidence"], z["part_prob"], z["mask_prob"]), None
+    t0 = time.perf_counter()
+    det = run_detection(model, episode, cfg, progress=False)
+    seconds = time.perf_counter() - t0
+    if file:
+        os.makedirs(cache, exist_ok=True)
+        tmp = file + ".tmp.npz"
+        np.savez_compressed(tmp, uv=det.uv, confidence=det.confidence, part_prob=det.part_prob, mask_prob=det.mask_prob)
+        os.replace(tmp, file)
+    return det, seconds
+
+
+def reference_projections(robot, kps, episode: Episode, T_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Projections `(T, K, 2)` px of the keypoint set under the reference pose, and in-frame `(T, K)`."""
+    kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name).numpy()
+    uv, z = project_with_depth(T_true, episode.intrinsics.K, kp3d)
+    w, h = episode.intrinsics.width, episode.intrinsics.height
+    inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+    return uv, inside
+
+
+def detection_errors(robot, kps, episode: Episode, det: Detections, T_true: np.ndarray, min_confidence: float) -> dict:
+    """2D error of confident detections whose reference projection is in the frame: overall median,
+    p90, share under 3 px, and per part; per keypoint the median offset (bias) and the spread around it."""
+    ref, inside = reference_projections(robot, kps, episode, T_true)
+    ok = inside & (det.confidence >= min_confidence)
+    diff = det.uv - ref
+    err = np.linalg.norm(diff, axis=-1)
+    e = err[ok]
+    parts = {}
+    for part in dict.fromkeys(kps.parts):
+        cols = np.array([p == part for p in kps.parts])
+        m = ok & cols[None, :]
+        parts[part] = {"count": int(m.sum()), "median_px": float(np.median(err[m])) if m.any() else float("nan")}
+    per_kp = {}
+    for k, name in enumerate(kps.names):
+        m = ok[:, k]
+        if m.sum() < 3:
+            continue
+        d = diff[m, k]
+        bias = np.median(d, 0)
+        per_kp[name] = {"count": int(m.sum()), "bias_px": bias.tolist(), "bias_norm_px": float(np.linalg.norm(bias)), "spread_px": float(np.median(np.linalg.norm(d - bias, axis=1)))}
+    return {
+        "count": int(ok.sum()),
+        "median_px": float(np.median(e)) if len(e) else float("nan"),
+        "p90_px": float(np.percentile(e, 90)) if len(e) else float("nan"),
+        "under_3px": float((e < 3).mean()) if len(e) else float("nan"),
+        "parts": parts,
+        "keypoints": per_kp,
+    }

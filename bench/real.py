@@ -1,0 +1,133 @@
+"""Score calibration on episodes with a reference pose (real footage such as `realdev/panda_1`, or
+synthetic episodes): batch and single-frame AUC / mean / median ADD, rotation and translation
+error, the 2D error of the detections against the reference projections (median, p90, per part),
+and whether the reported 1-sigma translation covers the true error.
+
+    python bench/real.py DIR [DIR ...] [--model MODEL] [--cache CACHE] [--settings FILE.yaml] [--json OUT.json]
+
+DIR holds episode folders (or is one) with `ground_truth.json`, e.g. from
+`ctrnetx convert realdev/panda_1 --format ctrnetx-panda --out EP`. ADD is on DREAM's 7 link
+origins, AUC over 0-100 mm with failed frames counted (DREAM protocol). `--cache` keeps each
+episode's detections (keyed by model file and episode) so that re-runs score calibration changes
+in seconds. Ground truth is read only to score.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _bench_common import cached_detections, detection_errors, episode_name  # noqa: E402
+
+from ctrnetx.data.episode import load_episode, robot_ref_of  # noqa: E402
+from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
+from ctrnetx.eval.metrics import add_error, pose_errors, summarize_add  # noqa: E402
+from ctrnetx.models.store import load_model  # noqa: E402
+from ctrnetx.overrides import apply_overrides, read_settings_file  # noqa: E402
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, resolve_config  # noqa: E402
+from ctrnetx.pipeline.evaluate import find_episodes  # noqa: E402
+from ctrnetx.robot.spec import load_robot  # noqa: E402
+
+# CtRNet-X paper, Panda partial-view dataset (robot in view / in and out of view)
+PAPER_ROWS = [
+    ("paper CtRNet-X, in view", 70.8, 38.0, 60.3, 59.0),
+    ("paper CtRNet-X, in and out", 79.7, 22.0, 59.8, 56.0),
+]
+
+
+def score_episode(path: str, model, model_path: str | None, cfg_batch: CalibrationConfig, cfg_single: CalibrationConfig, cache: str | None) -> dict:
+    robot = load_robot(robot_ref_of(path))
+    ep = load_episode(path, robot.joint_names)
+    T_true = np.asarray(load_ground_truth(path)["T_cam_base"])
+    t0 = time.perf_counter()
+    det, det_seconds = cached_detections(model, model_path, ep, path, cfg_batch, cache)
+    kps = robot.keypoint_set(model.cfg.keypoint_set)
+    dream = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "dream").numpy()
+    row: dict = {"episode": episode_name(path), "frames": len(ep), "detect_s": det_seconds}
+    t1 = time.perf_counter()
+    batch = calibrate_from_detections(ep, robot, kps.name, list(model.cfg.part_names), det, cfg_batch)
+    row["batch_solve_s"] = time.perf_counter() - t1
+    adds = [add_error(batch.T_cam_base, T_true, p) for p in dream]
+    row["batch"] = {**summarize_add(adds), **pose_errors(batch.T_cam_base, T_true)}
+    unc = batch.summary.get("uncertainty", {})
+    sigma = unc.get("sigma_translation_m", float("nan"))
+    boot = unc.get("std_translation_m", float("nan"))
+    row["batch"]["reported_sigma_translation_m"] = sigma
+    row["batch"]["bootstrap_sigma_translation_m"] = boot
+    row["batch"]["sigma_covers_error"] = bool(np.isfinite(sigma) and row["batch"]["translation_m"] <= sigma)
+    row["batch"]["verdict"] = batch.summary.get("verdict", {}).get("label", "-")
+    single = calibrate_from_detections(ep, robot, kps.name, list(model.cfg.part_names), det, cfg_single)
+    s_adds = [add_error(np.asarray(f["T_cam_base"]) if f.get("T_cam_base") is not None else None, T_true, p) for f, p in zip(single.frames, dream)]
+    row["single"] = summarize_add(s_adds)
+    row["detections_2d"] = detection_errors(robot, kps, ep, det, T_true, cfg_batch.confidence_threshold)
+    row["seconds"] = time.perf_counter() - t0
+    return row
+
+
+def _mm(x: float) -> str:
+    return f"{1000 * x:.1f}" if np.isfinite(x) else "inf"
+
+
+def print_tables(rows: list[dict]) -> None:
+    print("\n| episode | batch AUC | batch mean / median ADD mm | rot deg | trans mm | 1-sigma mm (reported / Jacobian) | covered | verdict | single AUC | single mean / median ADD mm | single success |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        b, s = r["batch"], r["single"]
+        print(
+            f"| {r['episode']} | {100 * b['auc_add']:.1f} | {_mm(b['mean_add_m'])} / {_mm(b['median_add_m'])} | {b['rotation_deg']:.2f} | {_mm(b['translation_m'])} | "
+            f"{_mm(b['reported_sigma_translation_m'])} / {_mm(b['bootstrap_sigma_translation_m'])} | {'yes' if b['sigma_covers_error'] else 'no'} | {b['verdict']} | "
+            f"{100 * s['auc_add']:.1f} | {_mm(s['mean_add_m'])} / {_mm(s['median_add_m'])} | {100 * s['success_rate']:.0f}% |"
+        )
+    if len(rows) > 1:
+        cov = np.mean([r["batch"]["sigma_covers_error"] for r in rows])
+        med = lambda key, mode="batch": np.median([r[mode][key] for r in rows])  # noqa: E731
+        print(f"| **all {len(rows)}: mean AUC, median over episodes** | {np.mean([100 * r['batch']['auc_add'] for r in rows]):.1f} | {_mm(med('mean_add_m'))} / {_mm(med('median_add_m'))} | "
+              f"{med('rotation_deg'):.2f} | {_mm(med('translation_m'))} | - | {100 * cov:.0f}% | - | "
+              f"{np.mean([100 * r['single']['auc_add'] for r in rows]):.1f} | {_mm(med('mean_add_m', 'single'))} / {_mm(med('median_add_m', 'single'))} | - |")
+    for name, auc_b, add_b, auc_s, add_s in PAPER_ROWS:
+        print(f"| {name} | {auc_b} | {add_b} / - | - | - | - | - | - | {auc_s} | {add_s} / - | - |")
+    print("\n2D error of confident in-frame detections against the reference projections (px):")
+    print("| episode | keypoints | median | p90 | under 3 px | " + " | ".join(rows[0]["detections_2d"]["parts"]) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(rows[0]["detections_2d"]["parts"]))
+    for r in rows:
+        d = r["detections_2d"]
+        print(f"| {r['episode']} | {d['count']} | {d['median_px']:.1f} | {d['p90_px']:.1f} | {100 * d['under_3px']:.0f}% | " + " | ".join(f"{v['median_px']:.1f}" for v in d["parts"].values()) + " |")
+    t = [r["detect_s"] for r in rows if r["detect_s"] is not None]
+    print(f"\nbatch solve {np.mean([r['batch_solve_s'] for r in rows]):.2f} s per episode" + (f"; detection {np.mean(t):.1f} s per episode (not cached)" if t else ""))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("dirs", nargs="+")
+    ap.add_argument("--model", default=None, help="model file (default: the shipped model)")
+    ap.add_argument("--cache", default=None, help="folder for cached detections")
+    ap.add_argument("--settings", default=None, help="YAML of CalibrationConfig fields")
+    ap.add_argument("--json", default=None, help="write the per-episode rows here")
+    ap.add_argument("--max-episodes", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    model = load_model(args.model).eval()
+    overrides = read_settings_file(args.settings) if args.settings else {}
+    cfg_batch = resolve_config(apply_overrides(CalibrationConfig(mode="batch"), overrides), model)
+    cfg_single = resolve_config(apply_overrides(CalibrationConfig(mode="single", bootstrap=0), {k: v for k, v in overrides.items() if k != "mode"}), model)
+    print(f"keypoint_shrink {cfg_batch.keypoint_shrink}")
+    paths = [p for d in args.dirs for p in find_episodes(d) if os.path.exists(os.path.join(p, "ground_truth.json"))]
+    if args.max_episodes:
+        paths = paths[: args.max_episodes]
+    rows = [score_episode(p, model, args.model, cfg_batch, cfg_single, args.cache) for p in paths]
+    print_tables(rows)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
