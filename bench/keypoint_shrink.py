@@ -66,11 +66,15 @@ def main() -> None:
     print("median | " + " | ".join(f"{1000 * m:.1f}" for m in med))
     print("mean   | " + " | ".join(f"{1000 * m:.1f}" for m in finite.mean(0)))
     best = GRID[int(np.argmin(med))]
+    per_episode = np.array(GRID)[np.argmin(finite, 1)]
+    spread = float(1.4826 * np.median(np.abs(per_episode - np.median(per_episode))))
     print(f"best keypoint_shrink {best} (median ADD {1000 * med.min():.1f} mm; 1.0 gives {1000 * med[-1]:.1f} mm) on {len(paths)} episodes")
+    print(f"best factor per episode: {' '.join(f'{x:.1f}' for x in per_episode)}; spread (1.48 MAD) {spread:.2f} = keypoint_shrink_std")
     if args.write:
         out = detector_geometry_path(args.model)
         write_json(out, {
             "keypoint_shrink": best,
+            "keypoint_shrink_std": round(spread, 3),
             "measured_on": [episode_name(p) for p in paths],
             "median_add_m": {f"{s:.1f}": float(m) for s, m in zip(GRID, med)},
             "command": "python bench/keypoint_shrink.py " + " ".join(os.path.basename(os.path.normpath(d)) for d in args.dirs) + " --write",

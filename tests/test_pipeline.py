@@ -115,3 +115,16 @@ def test_keypoint_bootstrap_sees_a_bias_shared_by_each_keypoint_type(episode_dir
     assert u["keypoint_bootstrap_std_translation_m"] > 3 * u["std_translation_m"]
     assert u["keypoint_bootstrap_std_translation_m"] > 3 * u["bootstrap_std_translation_m"]
     assert u["sigma_translation_m"] > 0.3 * err
+
+
+def test_verdict_separates_consistent_from_self_contradicting_evidence(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, _ = _oracle(ep, gt, panda, 0.3, 0.0)
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30))
+    assert cal.summary["verdict"]["label"] == "good", cal.summary["verdict"]
+    rng = np.random.default_rng(5)
+    det.uv = det.uv + rng.normal(0, 25.0, (1, det.uv.shape[1], 2))  # large per-type biases
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30, reprojection_threshold=0.5))
+    assert cal.summary["verdict"]["label"] in ("usable", "doubtful"), cal.summary["verdict"]
+    assert cal.summary["verdict"]["reasons"]

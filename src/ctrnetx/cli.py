@@ -116,9 +116,11 @@ def _print_calibration(res: dict) -> None:
     if "refine" in res:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")
-    if "std_translation_m" in unc:
-        typer.echo(f"uncertainty (1 sigma): translation {unc['std_translation_m'] * 1000:.1f} mm, rotation {unc['std_rotation_deg']:.2f} deg (Jacobian)"
-                   + (f"; bootstrap {unc['bootstrap_std_translation_m'] * 1000:.1f} mm, {unc['bootstrap_std_rotation_deg']:.2f} deg" if "bootstrap_std_translation_m" in unc else ""))
+    if "sigma_translation_m" in unc:
+        typer.echo(f"uncertainty (1 sigma): translation {unc['sigma_translation_m'] * 1000:.1f} mm, rotation {unc['sigma_rotation_deg']:.2f} deg "
+                   f"(frame and keypoint bootstraps, keypoint shrink; pixel noise alone: {unc['std_translation_m'] * 1000:.1f} mm)")
+    if "verdict" in res:
+        typer.echo(f"verdict: {res['verdict']['label']} ({'; '.join(res['verdict']['reasons'])})")
 
 
 @app.command("calibrate-all")

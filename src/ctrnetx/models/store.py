@@ -81,6 +81,9 @@ def detector_geometry(model_path: str | None, robot: str = "panda") -> dict:
     shrink = data.get("keypoint_shrink", 1.0)
     if not isinstance(shrink, (int, float)) or not 0.0 <= shrink <= 1.5:
         raise InputError(f"{path}: keypoint_shrink must be a number in [0, 1.5], got {shrink!r}")
+    std = data.get("keypoint_shrink_std", 0.0)
+    if not isinstance(std, (int, float)) or not 0.0 <= std <= 1.0:
+        raise InputError(f"{path}: keypoint_shrink_std must be a number in [0, 1], got {std!r}")
     return data
 
 

@@ -48,6 +48,15 @@ class CalibrationConfig:
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
     keypoint_shrink: float | None = None
+    # Its uncertainty (1 sigma, the spread of the best factor over the tuning episodes); the pose's
+    # sensitivity to it enters the reported uncertainty. None: the model's measured value, else 0.
+    keypoint_shrink_std: float | None = None
+    # verdict: "good" below both, "usable" below doubtful_*, else "doubtful" (translation m, rotation deg)
+    verdict_good_m: float = 0.02
+    verdict_good_deg: float = 3.0
+    verdict_doubtful_m: float = 0.05
+    verdict_doubtful_deg: float = 10.0
+    verdict_min_frame_share: float = 0.3  # fewer frames with used keypoints than this share: doubtful
 
 
 @dataclass
@@ -178,10 +187,22 @@ def _bootstrap(T, kp3d, uv, conf, used, K, dist, n, by: str, seed=0) -> tuple[fl
     return float(np.sqrt(np.trace(np.cov(ts.T)))), float(np.degrees(np.sqrt(np.trace(np.cov(rs.T)))))
 
 
-def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: int) -> dict:
+def _shrink_sensitivity(T, kp3d_lo, kp3d_hi, uv, conf, used, K, dist) -> tuple[float, float]:
+    """Half the change (translation m, rotation deg) of the batch estimate between keypoints
+    shrunk by `shrink - std` and `shrink + std`: the pose error one sigma of the shrink factor causes."""
+    rvec0 = cv2.Rodrigues(T[:3, :3])[0].reshape(3)
+    sols = [refine_weighted(p[used], uv[used], K, rvec0, T[:3, 3], conf[used], dist, iterations=10) for p in (kp3d_lo, kp3d_hi)]
+    (r1, t1, _, _), (r2, t2, _, _) = sols
+    R1, R2 = cv2.Rodrigues(r1)[0], cv2.Rodrigues(r2)[0]
+    angle = np.degrees(np.arccos(np.clip((np.trace(R1.T @ R2) - 1) / 2, -1.0, 1.0)))
+    return float(0.5 * np.linalg.norm(t1 - t2)), float(0.5 * angle)
+
+
+def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: int, shrink_points: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """1-sigma of the batch estimate: the PnP Jacobian's (independent pixel noise only), a frame
-    bootstrap and a keypoint-type bootstrap; `sigma_*` combines the two bootstraps in quadrature
-    (falling back to the Jacobian's when they cannot be drawn) and is the figure to report."""
+    bootstrap, a keypoint-type bootstrap and, with `shrink_points` (the keypoints at shrink -/+ its
+    std), the pose's sensitivity to the keypoint shrink factor; `sigma_*` combines the last three
+    in quadrature (falling back to the Jacobian's when none can be drawn) and is the figure to report."""
     out = {"std_translation_m": result.std_translation_m(), "std_rotation_deg": result.std_rotation_deg()}
     frame = _bootstrap(T, kp3d, uv, conf, used, K, dist, samples, "frame")
     kind = _bootstrap(T, kp3d, uv, conf, used, K, dist, samples, "keypoint", seed=1)
@@ -189,7 +210,10 @@ def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: in
         out["bootstrap_std_translation_m"], out["bootstrap_std_rotation_deg"] = frame
     if kind:
         out["keypoint_bootstrap_std_translation_m"], out["keypoint_bootstrap_std_rotation_deg"] = kind
-    parts = [b for b in (frame, kind) if b]
+    shrink = _shrink_sensitivity(T, *shrink_points, uv, conf, used, K, dist) if shrink_points is not None else None
+    if shrink:
+        out["keypoint_shrink_translation_m"], out["keypoint_shrink_rotation_deg"] = shrink
+    parts = [b for b in (frame, kind, shrink) if b]
     if parts:
         out["sigma_translation_m"] = float(np.sqrt(sum(b[0] ** 2 for b in parts)))
         out["sigma_rotation_deg"] = float(np.sqrt(sum(b[1] ** 2 for b in parts)))
@@ -199,12 +223,38 @@ def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: in
     return out
 
 
+def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
+    """`{"label": "good" | "usable" | "doubtful", "reasons": [...]}` from a batch summary: the
+    reported 1-sigma (translation and rotation) against the thresholds in `cfg`, and the share of
+    frames whose keypoints the estimate rests on."""
+    unc = summary.get("uncertainty", {})
+    t = unc.get("sigma_translation_m", float("nan"))
+    r = unc.get("sigma_rotation_deg", float("nan"))
+    share = summary["frames_used"] / max(1, summary["frames_total"])
+    reasons, label = [], "good"
+    if not np.isfinite(t) or t > cfg.verdict_doubtful_m or not np.isfinite(r) or r > cfg.verdict_doubtful_deg:
+        label = "doubtful"
+        reasons.append(f"the evidence disagrees with itself: 1-sigma {1000 * t:.0f} mm / {r:.1f} deg (doubtful above {1000 * cfg.verdict_doubtful_m:.0f} mm or {cfg.verdict_doubtful_deg:g} deg)")
+    elif t > cfg.verdict_good_m or r > cfg.verdict_good_deg:
+        label = "usable"
+        reasons.append(f"1-sigma {1000 * t:.0f} mm / {r:.1f} deg (good below {1000 * cfg.verdict_good_m:.0f} mm and {cfg.verdict_good_deg:g} deg)")
+    if share < cfg.verdict_min_frame_share:
+        label = "doubtful"
+        reasons.append(f"only {summary['frames_used']} of {summary['frames_total']} frames have keypoints the estimate agrees with")
+    if not reasons:
+        reasons.append(f"1-sigma {1000 * t:.0f} mm / {r:.1f} deg from {summary['keypoints_used']} keypoints in {summary['frames_used']} frames")
+    return {"label": label, "reasons": reasons}
+
+
 def resolve_config(cfg: CalibrationConfig, model: KeypointNet) -> CalibrationConfig:
     """`cfg` with the settings left to the model (`keypoint_shrink=None`) filled in from the
     model's measured geometry (`load_model` attaches it), 1.0 when it has none."""
-    if cfg.keypoint_shrink is not None:
-        return cfg
-    return replace(cfg, keypoint_shrink=float(getattr(model, "geometry", {}).get("keypoint_shrink", 1.0)))
+    geometry = getattr(model, "geometry", {})
+    if cfg.keypoint_shrink is None:
+        cfg = replace(cfg, keypoint_shrink=float(geometry.get("keypoint_shrink", 1.0)))
+    if cfg.keypoint_shrink_std is None:
+        cfg = replace(cfg, keypoint_shrink_std=float(geometry.get("keypoint_shrink_std", 0.0)))
+    return cfg
 
 
 def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: CalibrationConfig, progress: bool = True) -> Calibration:
@@ -275,7 +325,11 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             T_final = result.T_cam_obj
             used = np.zeros_like(use)
             used[use] = result.inliers
-            summary["uncertainty"] = uncertainty(result, T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap)
+            shrink_points = None
+            if cfg.keypoint_shrink_std:
+                q = torch.as_tensor(episode.joints, dtype=torch.float64)
+                shrink_points = tuple(robot.keypoints(q, kps.name, shrink=shrink + d * cfg.keypoint_shrink_std).numpy() for d in (-1, 1))
+            summary["uncertainty"] = uncertainty(result, T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap, shrink_points)
         else:
             summary["reason"] = result.reason
     else:
@@ -307,6 +361,8 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["frames_total"] = len(episode)
     summary["frames_used"] = int(used.any(1).sum())
     summary["keypoints_used"] = int(used.sum())
+    if cfg.mode == "batch" and T_final is not None:
+        summary["verdict"] = verdict(summary, cfg)
     frames = []
     for i in range(len(episode)):
         rec = {
