@@ -133,6 +133,22 @@ def test_bad_options(tmp_path):
     _assert_one_line_error(run_cli("convert", str(tmp_path), "--format", "ctrnetx-panda", "--out", str(tmp_path / "ep")), "info.json")
 
 
+@pytest.mark.parametrize("distortion, message", [([0.1, 0.0, 0.0], "3 coefficients"), (["a", 0, 0, 0, 0], "list of numbers")])
+def test_bad_distortion_is_one_line_before_detection(good_episode, tmp_path, distortion, message):
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.errors import InputError
+
+    ep = _copy(good_episode, tmp_path)
+    with open(os.path.join(ep, "camera.json")) as f:
+        cam = json.load(f)
+    cam["distortion"] = distortion
+    with open(os.path.join(ep, "camera.json"), "w") as f:
+        json.dump(cam, f)
+    with pytest.raises(InputError, match=message):
+        load_episode(ep)
+    _assert_one_line_error(run_cli("calibrate", ep, "--out", str(tmp_path / "out")), message)
+
+
 def test_calibrate_all_records_failures_and_resumes(good_episode, tmp_path, random_model):
     root = tmp_path / "many"
     root.mkdir()
@@ -149,6 +165,14 @@ def test_calibrate_all_records_failures_and_resumes(good_episode, tmp_path, rand
     before = (out / "a" / "calibration.json").stat().st_mtime_ns
     assert run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model).returncode == 0
     assert (out / "a" / "calibration.json").stat().st_mtime_ns == before  # skipped, not redone
+    # --strict tells scripts that an episode failed
+    r = run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model, "--strict")
+    assert r.returncode == 1 and "--strict" in r.stderr
+    # a result made with other settings is not reused
+    r = run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model, "--mode", "single")
+    assert r.returncode == 0 and "calibrated again" in r.stdout
+    with open(out / "a" / "calibration.json") as f:
+        assert json.load(f)["mode"] == "single"
 
 
 def test_demo_runs_end_to_end_with_the_shipped_model(tmp_path):

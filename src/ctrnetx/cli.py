@@ -131,13 +131,19 @@ def calibrate_all_cmd(
     model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
     visibility: str = typer.Option("builtin", help="builtin | none | clip:ADAPTERS"),
     overlays: int = typer.Option(0, help="Overlay PNGs per episode."),
+    strict: bool = typer.Option(False, help="Exit with status 1 when any episode got no pose (for scripts)."),
 ) -> None:
     """Calibrate every episode under a folder; resumable, bad episodes are recorded, not fatal."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig
     from ctrnetx.pipeline.many import calibrate_all
 
-    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility, bootstrap=0), str(model) if model else None, overlays)
+    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility), str(model) if model else None, overlays)
+    if r["redone"]:
+        typer.echo(f"{r['redone']} earlier result(s) were made with other settings or another model and were calibrated again")
     typer.echo(f"{r['calibrated']}/{r['episodes']} episodes calibrated ({r['failed']} without a pose); summary: {r['summary']}")
+    if strict and r["failed"]:
+        typer.echo(f"--strict: {r['failed']} episode(s) failed; reasons in {r['summary']}", err=True)
+        raise typer.Exit(1)
 
 
 @app.command("evaluate")

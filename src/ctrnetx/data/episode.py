@@ -81,9 +81,14 @@ def load_episode(root: str, expected_joint_names: list[str] | tuple[str, ...] | 
         cam = json.load(f)
     distortion = None
     if cam.get("distortion") is not None:
-        distortion = np.asarray(cam["distortion"], dtype=np.float64).reshape(-1)
+        raw = cam["distortion"]
+        if not isinstance(raw, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in raw):
+            raise InputError(f"{os.path.join(root, 'camera.json')}: distortion must be a list of numbers (OpenCV order k1, k2, p1, p2[, k3, ...]), got {str(raw)[:60]}")
+        if len(raw) not in (4, 5, 8, 12, 14):
+            raise InputError(f"{os.path.join(root, 'camera.json')}: distortion has {len(raw)} coefficients; OpenCV takes 4, 5, 8, 12 or 14 (k1, k2, p1, p2[, k3, ...]), or leave it out")
+        distortion = np.asarray(raw, dtype=np.float64)
         if not np.all(np.isfinite(distortion)):
-            raise InputError("camera.json: distortion contains NaN or infinity")
+            raise InputError(f"{os.path.join(root, 'camera.json')}: distortion contains NaN or infinity")
     jpath = os.path.join(root, "joints.csv")
     if not os.path.exists(jpath):
         raise InputError(f"joints file not found: {jpath}; write joints.csv with header image,<joint names>")
