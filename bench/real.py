@@ -112,6 +112,7 @@ def main() -> None:
     ap.add_argument("--settings", default=None, help="YAML of CalibrationConfig fields")
     ap.add_argument("--json", default=None, help="write the per-episode rows here")
     ap.add_argument("--max-episodes", type=int, default=0)
+    ap.add_argument("--compare", default=None, help="a --json file of an earlier run: count the episodes whose batch ADD this run lowers")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model = load_model(args.model).eval()
@@ -124,6 +125,11 @@ def main() -> None:
         paths = paths[: args.max_episodes]
     rows = [score_episode(p, model, args.model, cfg_batch, cfg_single, args.cache) for p in paths]
     print_tables(rows)
+    if args.compare:
+        with open(args.compare) as f:
+            before = {r["episode"]: r for r in json.load(f)}
+        pairs = [(before[r["episode"]]["batch"]["mean_add_m"], r["batch"]["mean_add_m"]) for r in rows if r["episode"] in before]
+        print(f"\nagainst {args.compare}: batch mean ADD lower on {sum(b < a for a, b in pairs)} of {len(pairs)} episodes, higher on {sum(b > a for a, b in pairs)}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
