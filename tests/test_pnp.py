@@ -80,3 +80,35 @@ def test_gauss_newton_pnp_converges_and_is_differentiable():
         return gauss_newton_pnp(P3, p2, w, Kt, T_true, iterations=3)[..., :3, 3]
 
     assert torch.autograd.gradcheck(f, (P2g, Wg), eps=1e-6, atol=1e-5)
+
+
+def test_solve_pnp_names_the_bad_argument():
+    import pytest
+
+    from ctrnetx.geometry.pnp import solve_pnp
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    obj = np.random.default_rng(0).uniform(-0.2, 0.2, (10, 3)) + [0, 0, 1]
+    img = np.zeros((10, 2))
+    with pytest.raises(ValueError, match="image_points must be numbers"):
+        solve_pnp(obj, np.array([[None, 1]] * 10, dtype=object), K)
+    with pytest.raises(ValueError, match="K must be a finite 3x3"):
+        solve_pnp(obj, img, np.eye(4))
+    with pytest.raises(ValueError, match="object_points must have shape"):
+        solve_pnp(obj[:, :2], img, K)
+    with pytest.raises(ValueError, match="10 points but image_points has 9"):
+        solve_pnp(obj, img[:9], K)
+
+
+def test_ransac_failure_is_flagged():
+    from ctrnetx.geometry.pnp import solve_pnp
+
+    rng = np.random.default_rng(1)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    obj = rng.uniform(-0.2, 0.2, (12, 3)) + [0, 0, 1]
+    c = obj
+    img = np.stack([500 * c[:, 0] / c[:, 2] + 320, 500 * c[:, 1] / c[:, 2] + 240], 1)
+    good = solve_pnp(obj, img, K, reprojection_threshold_px=2.0)
+    assert good.ok and good.extras["ransac_fallback"] is False
+    noisy = solve_pnp(obj, img + rng.normal(0, 40, img.shape), K, reprojection_threshold_px=0.01)
+    assert noisy.extras.get("ransac_fallback") is True or not noisy.ok

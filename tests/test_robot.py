@@ -139,3 +139,18 @@ def test_shrunk_keypoints_move_towards_the_link_centroid(panda):
     assert not torch.allclose(on_mesh[0, base], centre[0, base], atol=1e-3)
     c = panda.link_centroid("panda_link0")
     assert np.all(np.abs(c) < 0.3)
+
+
+@pytest.mark.parametrize("joint_xml, message", [
+    ('<joint name="j2" type="revolute"><parent link="b"/><child link="c"/><axis xyz="0 0 1"/><limit lower="-1" upper="1"/><mimic joint="nope"/></joint>', "mimics joint 'nope'"),
+    ('<joint name="j2" type="revolute"><parent link="b"/><child link="c"/><axis xyz="0 0 1"/><limit lower="low" upper="1"/></joint>', "limit lower"),
+])
+def test_bad_urdf_joints_are_input_errors(tmp_path, joint_xml, message):
+    from ctrnetx.errors import InputError
+    from ctrnetx.robot.urdf import parse_urdf
+
+    xml = ('<robot name="r"><link name="a"/><link name="b"/><link name="c"/>'
+           '<joint name="j1" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/><limit lower="-1" upper="1"/></joint>'
+           + joint_xml + '</robot>')
+    with pytest.raises(InputError, match=message):
+        parse_urdf(xml)

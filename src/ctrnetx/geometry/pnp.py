@@ -97,6 +97,15 @@ def refine_weighted(object_points, image_points, K, rvec, tvec, weights=None, di
     return rvec, tvec, J, r
 
 
+def _as_points(a, dim: int, name: str) -> np.ndarray:
+    arr = np.asarray(a)
+    if arr.dtype == object or not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"solve_pnp: {name} must be numbers, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise ValueError(f"solve_pnp: {name} must have shape (N, {dim}), got {arr.shape}")
+    return arr.astype(np.float64)
+
+
 def solve_pnp(
     object_points: np.ndarray,
     image_points: np.ndarray,
@@ -108,9 +117,18 @@ def solve_pnp(
     ransac_iterations: int = 300,
     seed: int = 0,
 ) -> PnPResult:
-    """Robust PnP. See the module docstring for conventions."""
-    obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
-    img = np.asarray(image_points, dtype=np.float64).reshape(-1, 2)
+    """Robust PnP. See the module docstring for conventions. When RANSAC finds no consensus the
+    pose is solved on all points and `extras["ransac_fallback"]` is True.
+
+    Raises `ValueError` naming the argument for inputs of the wrong shape or type."""
+    obj, img = _as_points(object_points, 3, "object_points"), _as_points(image_points, 2, "image_points")
+    if len(obj) != len(img):
+        raise ValueError(f"solve_pnp: object_points has {len(obj)} points but image_points has {len(img)}")
+    K = np.asarray(K)
+    if K.shape != (3, 3) or not np.issubdtype(K.dtype, np.number) or not np.all(np.isfinite(K)):
+        raise ValueError(f"solve_pnp: K must be a finite 3x3 matrix, got shape {K.shape}")
+    if dist is not None and np.asarray(dist).size not in (4, 5, 8, 12, 14):
+        raise ValueError(f"solve_pnp: dist must hold 4, 5, 8, 12 or 14 coefficients, got {np.asarray(dist).size}")
     n = len(obj)
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
     finite = np.isfinite(obj).all(1) & np.isfinite(img).all(1) & np.isfinite(w) & (w > 0)
@@ -123,7 +141,9 @@ def solve_pnp(
     idx = np.nonzero(finite)[0]
     o, i2 = np.ascontiguousarray(obj[idx]), np.ascontiguousarray(img[idx])
     ok = False
+    tried_ransac = False
     if ransac and len(idx) > MIN_POINTS + 1:
+        tried_ransac = True
         cv2.setRNGSeed(seed)
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
             o, i2, K, dist_cv, iterationsCount=ransac_iterations, reprojectionError=reprojection_threshold_px,
@@ -134,6 +154,7 @@ def solve_pnp(
             sel[inl.reshape(-1)] = True
         else:
             ok = False
+    ransac_ok = ok
     if not ok:
         ok, rvec, tvec = cv2.solvePnP(o, i2, K, dist_cv, flags=cv2.SOLVEPNP_SQPNP)
         sel = np.ones(len(idx), dtype=bool)
@@ -162,4 +183,4 @@ def solve_pnp(
     except np.linalg.LinAlgError:
         cov = None
     rmse = float(np.sqrt(float(r @ r) / max(wsel.sum(), 1e-9)))
-    return PnPResult(T, inliers, rmse, cov, None, len(idx))
+    return PnPResult(T, inliers, rmse, cov, None, len(idx), extras={"ransac_fallback": tried_ransac and not ransac_ok})

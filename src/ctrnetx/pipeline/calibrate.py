@@ -323,6 +323,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 result, use = r2, use2
         if result.ok:
             T_final = result.T_cam_obj
+            summary["ransac_fallback"] = bool(result.extras.get("ransac_fallback", False))  # no consensus: solved on all points
             used = np.zeros_like(use)
             used[use] = result.inliers
             shrink_points = None

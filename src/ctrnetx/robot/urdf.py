@@ -161,8 +161,8 @@ def parse_urdf(text: str, base_dir: str = ".") -> URDFModel:
                 raise InputError(f"URDF joint '{name}' has a zero axis")
             axis = axis / n
         lim = je.find("limit")
-        lower = float(lim.get("lower", "-inf")) if lim is not None else -np.inf
-        upper = float(lim.get("upper", "inf")) if lim is not None else np.inf
+        lower = _floats(lim.get("lower"), 1, -np.inf, f"joint {name} limit lower")[0] if lim is not None else -np.inf
+        upper = _floats(lim.get("upper"), 1, np.inf, f"joint {name} limit upper")[0] if lim is not None else np.inf
         if jtype == "continuous":
             lower, upper = -np.inf, np.inf
         mim = je.find("mimic")
@@ -177,10 +177,14 @@ def parse_urdf(text: str, base_dir: str = ".") -> URDFModel:
                 lower,
                 upper,
                 mimic=mim.get("joint") if mim is not None else None,
-                mimic_multiplier=float(mim.get("multiplier", "1")) if mim is not None else 1.0,
-                mimic_offset=float(mim.get("offset", "0")) if mim is not None else 0.0,
+                mimic_multiplier=_floats(mim.get("multiplier"), 1, 1.0, f"joint {name} mimic multiplier")[0] if mim is not None else 1.0,
+                mimic_offset=_floats(mim.get("offset"), 1, 0.0, f"joint {name} mimic offset")[0] if mim is not None else 0.0,
             )
         )
+    names = {j.name for j in joints}
+    for j in joints:
+        if j.mimic is not None and j.mimic not in names:
+            raise InputError(f"URDF joint '{j.name}' mimics joint '{j.mimic}', which the URDF does not have; fix the <mimic joint=...> name")
     children = [j.child for j in joints]
     if len(set(children)) != len(children):
         raise InputError("URDF is not a tree: a link has two parent joints")
