@@ -121,26 +121,31 @@ def test_episode_is_a_canonical_episode(tmp_path, panda):
 
 
 def test_derived_labels_of_a_stored_set_agree_with_the_stored_ones(partial_set, panda):
+    """Derived labels (no depth: back-facing surface points plus the segmentation) agree with the
+    generator's depth test on most in-frame keypoints, and far better than the segmentation alone
+    (`back_facing_cos` above 1 turns the back-face test off)."""
     from ctrnetx.data.relabel import derive_keypoint_labels
 
     out, _ = partial_set
-    stored_visible = derived_visible = 0
+    agree = {0.2: 0, 2.0: 0}
+    total = 0
     for i in range(12):
         _, seg_p, meta_p = frame_paths(out, i)
         with open(meta_p) as f:
             meta = json.load(f)
-        got = derive_keypoint_labels(panda, meta, read_mask(seg_p), "ctrnetx")
         kp = meta["keypoints"]["ctrnetx"]
-        assert got["in_frame"] == kp["in_frame"]
         inside = np.asarray(kp["in_frame"])
-        assert np.allclose(np.asarray(got["uv"])[inside], np.asarray(kp["uv"])[inside], atol=1e-3)
         vis_stored = inside & ~np.asarray(kp["occluded"])
-        vis_derived = inside & ~np.asarray(got["occluded"])
-        # without depth, only self-occlusion on the same link can be missed, never the reverse
-        assert np.mean(vis_derived[vis_stored]) > 0.95 if vis_stored.any() else True
-        stored_visible += int(vis_stored.sum())
-        derived_visible += int(vis_derived.sum())
-    assert stored_visible > 0 and derived_visible >= stored_visible
+        total += int(inside.sum())
+        for cos in agree:
+            got = derive_keypoint_labels(panda, meta, read_mask(seg_p), "ctrnetx", back_facing_cos=cos)
+            assert got["in_frame"] == kp["in_frame"]
+            assert np.allclose(np.asarray(got["uv"])[inside], np.asarray(kp["uv"])[inside], atol=1e-3)
+            vis_derived = inside & ~np.asarray(got["occluded"])
+            agree[cos] += int((vis_derived == vis_stored)[inside].sum())
+    assert total > 0
+    assert agree[0.2] / total > 0.8
+    assert agree[0.2] > agree[2.0]
 
 
 def test_frame_dataset_labels_a_set_the_data_was_not_made_with(partial_set, panda):
@@ -155,6 +160,26 @@ def test_frame_dataset_labels_a_set_the_data_was_not_made_with(partial_set, pand
     stored = np.asarray(meta["keypoints"]["ctrnetx"]["uv"])
     inside = np.asarray(meta["keypoints"]["ctrnetx"]["in_frame"])
     assert np.allclose(item["uv"][:12].numpy()[inside], stored[inside], atol=1e-3)  # dense starts with ctrnetx
+
+
+def test_hidden_keypoints_are_taught_no_peak_unless_asked(partial_set, panda):
+    from ctrnetx.data.frames import FrameDataset, list_frames
+
+    out, _ = partial_set
+    files = list_frames([out])
+    none = FrameDataset(files, "dense", list(panda.part_names), (160, 120), occluded_target="none")
+    peak = FrameDataset(files, "dense", list(panda.part_names), (160, 120), occluded_target="peak")
+    hidden_total = 0
+    for i in range(len(files)):
+        a, b = none[i], peak[i]
+        hidden = b["in_frame"] & ~b["visible"]
+        hidden_total += int(hidden.sum())
+        assert not a["in_frame"][hidden].any()  # "none": no peak where the point is hidden
+        assert torch.equal(a["in_frame"], a["visible"])
+        assert torch.equal(a["weight"], b["weight"])
+    assert hidden_total > 0
+    with pytest.raises(ValueError, match="occluded_target"):
+        FrameDataset(files, "dense", list(panda.part_names), (160, 120), occluded_target="maybe")
 
 
 def test_settings_overrides_change_one_field_and_refuse_typos():

@@ -44,7 +44,10 @@ class FrameDataset(torch.utils.data.Dataset):
     """Items: image `(3, H, W)` float [0,1], uv `(K, 2)` input px, weight/in-frame/visible `(K,)`,
     mask `(1, H, W)` float, parts `(P,)` float (visible labels)."""
 
-    def __init__(self, meta_files: list[str], keypoint_set: str, part_names: list[str], input_size: tuple[int, int], augment: AugmentConfig | None = None, seed: int = 0, occluded_weight: float = 0.3):
+    def __init__(self, meta_files: list[str], keypoint_set: str, part_names: list[str], input_size: tuple[int, int], augment: AugmentConfig | None = None, seed: int = 0, occluded_weight: float = 0.3, occluded_target: str = "peak"):
+        if occluded_target not in ("peak", "none"):
+            raise ValueError(f"occluded_target must be 'peak' or 'none', got {occluded_target!r}")
+        self.occluded_target = occluded_target
         self.items = [m for m in meta_files if not m.endswith("ground_truth.json")]
         self.keypoint_set = keypoint_set
         self.part_names = part_names
@@ -93,11 +96,12 @@ class FrameDataset(torch.utils.data.Dataset):
         in_frame = in_frame & inside
         visible = in_frame & ~occluded
         weight = np.where(visible, 1.0, np.where(in_frame, self.occluded_weight, 1.0))  # out of frame: learn "no peak"
+        target = visible if self.occluded_target == "none" else in_frame  # hidden points: a peak, or learn "no peak"
         parts = np.array([float(meta["parts"].get(p, {}).get("visible", False)) for p in self.part_names], dtype=np.float32)
         return {
             "image": torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0,
             "uv": torch.from_numpy(np.nan_to_num(uv, nan=-1e4, posinf=-1e4, neginf=-1e4)).float(),
-            "in_frame": torch.from_numpy(in_frame),
+            "in_frame": torch.from_numpy(target),
             "visible": torch.from_numpy(visible),
             "weight": torch.from_numpy(weight).float(),
             "mask": torch.from_numpy(mask)[None],

@@ -92,3 +92,24 @@ def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     if area.sum() <= 0:
         return vertices.mean(0)
     return (tri.mean(1) * area[:, None]).sum(0) / area.sum()
+
+
+def surface_normals_at(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, tolerance: float = 0.004) -> np.ndarray:
+    """Outward unit normals `(N, 3)` of the mesh surface at `points (N, 3)` (mesh units): the
+    normal of the face the point lies on (within `tolerance` of the face's plane, inside its
+    bounding circle; the nearest plane wins), NaN rows for points on no face (not on the surface).
+    Assumes counter-clockwise (outward) winding."""
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(cross, axis=1)
+    ok = length > 0
+    tri, normal = tri[ok], cross[ok] / length[ok, None]
+    centroid = tri.mean(1)
+    reach = np.linalg.norm(tri - centroid[:, None], axis=-1).max(1) + tolerance
+    out = np.full((len(points), 3), np.nan)
+    for i, p in enumerate(np.asarray(points, dtype=np.float64)):
+        plane = np.abs(((p - tri[:, 0]) * normal).sum(1))
+        cand = (plane < tolerance) & (np.linalg.norm(centroid - p, axis=1) < reach)
+        if cand.any():
+            out[i] = normal[np.nonzero(cand)[0][np.argmin(plane[cand])]]
+    return out

@@ -243,6 +243,28 @@ class Robot:
         c = self._centroids[link]
         return fallback if c is None else c
 
+    def keypoint_normals(self, set_name: str) -> np.ndarray:
+        """Outward surface normals `(K, 3)` of a keypoint set in each keypoint's link frame; NaN
+        rows for keypoints that are not on their link's mesh surface (e.g. link origins)."""
+        key = ("normals", set_name)
+        if key not in self._centroids:
+            from ctrnetx.robot.mesh import load_mesh, surface_normals_at
+
+            kps = self.keypoint_set(set_name)
+            normals = np.full((len(kps), 3), np.nan)
+            for link in dict.fromkeys(kps.links):
+                rows = [i for i, ln in enumerate(kps.links) if ln == link]
+                verts, faces, off = [], [], 0
+                for vm in self.meshes(link):
+                    v, f = load_mesh(vm.filename)
+                    verts.append((v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3])
+                    faces.append(f + off)
+                    off += len(v)
+                if verts:
+                    normals[rows] = surface_normals_at(np.concatenate(verts), np.concatenate(faces), kps.offsets[rows])
+            self._centroids[key] = normals
+        return self._centroids[key]
+
     def link_centroid(self, link: str) -> np.ndarray | None:
         """Area-weighted centroid `(3,)` m of a link's visual meshes in the link frame; None for a
         link without meshes."""

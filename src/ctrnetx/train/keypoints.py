@@ -1,7 +1,8 @@
 """Pre-training the keypoint network on synthetic frames (`ctrnetx train keypoints`).
 
-Loss per frame: heatmap MSE (visible keypoints weight 1; occluded in-frame ones `occluded_weight`
-with the same Gaussian target; out-of-frame ones weight 1 with an all-zero target, so they learn
+Loss per frame: heatmap MSE (visible keypoints weight 1; occluded in-frame ones `occluded_weight`,
+with an all-zero target by default (`occluded_target="none"`: a hidden point is not guessed) or
+the Gaussian one (`"peak"`); out-of-frame ones weight 1 with an all-zero target, so they learn
 "no peak"), binary cross-entropy on the robot mask and on the part-visibility labels.
 
 Writes to OUT: `config.json` (resolved settings), `checkpoint.pt` (model, optimiser, step; for
@@ -51,6 +52,7 @@ class TrainKeypointsConfig:
     mask_weight: float = 0.5
     part_weight: float = 0.2
     occluded_weight: float = 0.3
+    occluded_target: str = "none"  # hidden in-frame keypoints: "none" teaches no peak there (v3), "peak" a peak (v1, v2)
     val_frames: int = 300
     val_every: int = 500
     checkpoint_every: int = 100
@@ -180,7 +182,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, best = int(ck["step"]), float(ck["best"])
-    train_ds = FrameDataset(train_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), cfg.augment, cfg.seed, cfg.occluded_weight)
+    train_ds = FrameDataset(train_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), cfg.augment, cfg.seed, cfg.occluded_weight, cfg.occluded_target)
     val_ds = FrameDataset(val_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), None)
     val_loader = torch.utils.data.DataLoader(val_ds, batch_size=16, collate_fn=collate_frames)
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
