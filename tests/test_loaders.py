@@ -88,6 +88,21 @@ def test_plain_folder(synthetic_episode, panda, tmp_path):
         convert(str(src), "folder", str(tmp_path / "ep2"), panda)
     with pytest.raises(InputError, match="unknown format"):
         convert(str(src), "bogus", str(tmp_path / "ep3"), panda)
+    np.savetxt(src / "f001.txt", ep.joints[1][:5])  # a joint file with fewer values than the others
+    with pytest.raises(InputError, match="f001.txt holds 5 joint values"):
+        convert(str(src), "folder", str(tmp_path / "ep4"), panda)
+    np.savetxt(src / "f001.txt", ep.joints[1])
+    (src / "f002.jpg").write_bytes(b"not an image")  # junk is refused by convert, not later by calibrate
+    with pytest.raises(InputError, match="f002.jpg"):
+        convert(str(src), "folder", str(tmp_path / "ep5"), panda)
+    assert not (tmp_path / "ep5").exists()
+
+
+def test_dream_reports_annotations_without_images(synthetic_episode, panda, tmp_path):
+    ep, _ = _make_dream_dir(synthetic_episode, panda, str(tmp_path / "dream"))
+    os.remove(tmp_path / "dream" / "000001.rgb.jpg")
+    info = convert(str(tmp_path / "dream"), "dream", str(tmp_path / "ep"), panda)
+    assert info["frames"] == len(ep) - 1 and info["skipped_without_image"] == 1 and "000001" in info["note"]
 
 
 def _make_ctrnetx_panda_dir(ep_dir, panda, dst):

@@ -182,6 +182,8 @@ def convert_cmd(
 
     info = convert(str(src), format, str(out), load_robot(robot), intrinsics=str(intrinsics) if intrinsics else None, camera=camera, stride=stride, K=str(K) if K else None, units=units)
     typer.echo(f"wrote episode {out} ({info['frames']} frames" + (", with ground truth" if info.get("ground_truth") else "") + ")")
+    if info.get("note"):
+        typer.echo(f"note: {info['note']}")
 
 
 @app.command("demo")

@@ -86,11 +86,12 @@ def convert_dream(src: str, out: str, robot: Robot, keypoint_set: str = "dream",
         raise InputError(f"no frame annotations (*.json) in {src}")
     kps = robot.keypoint_set(keypoint_set)
     os.makedirs(os.path.join(out, "images"), exist_ok=True)
-    names, joints, T_frames = [], [], []
+    names, joints, T_frames, skipped = [], [], [], []
     for mp in metas:
         stem = os.path.basename(mp)[: -len(".json")]
         img = next((os.path.join(src, stem + ext) for ext in (".rgb.jpg", ".rgb.png", ".jpg", ".png") if os.path.exists(os.path.join(src, stem + ext))), None)
         if img is None:
+            skipped.append(stem)
             continue
         d = _load_json(mp)
         try:
@@ -115,7 +116,9 @@ def convert_dream(src: str, out: str, robot: Robot, keypoint_set: str = "dream",
     if not names:
         raise InputError(f"no frames with images found in {src}")
     write_episode_files(out, intr, names, np.asarray(joints), robot.joint_names, robot.name)
-    info = {"frames": len(names), "source": os.path.abspath(src), "format": "dream"}
+    info = {"frames": len(names), "source": os.path.abspath(src), "format": "dream", "skipped_without_image": len(skipped)}
+    if skipped:
+        info["note"] = f"{len(skipped)} annotation(s) without an image were skipped (first: {skipped[0]}.json)"
     if T_frames:
         t = np.stack([T[:3, 3] for T in T_frames])
         best = int(np.argmin(np.linalg.norm(t - np.median(t, 0), axis=1)))
@@ -241,12 +244,21 @@ def convert_folder(src: str, out: str, robot: Robot, K_file: str | None) -> dict
             jf = next((stem + e for e in (".txt", ".npy", ".csv") if os.path.exists(stem + e)), None)
             if jf is None:
                 raise InputError(f"no joint file for {os.path.basename(im)}: expected {os.path.basename(stem)}.txt or .npy")
-            rows.append(_read_matrix(jf, None).reshape(-1))
+            row = _read_matrix(jf, None).reshape(-1)
+            if len(row) != robot.num_joints:
+                raise InputError(f"{jf} holds {len(row)} joint values, robot '{robot.name}' has {robot.num_joints} joints; fix that file")
+            rows.append(row)
         Q = np.stack(rows)
     if Q.shape[1] != robot.num_joints:
         raise InputError(f"joint files hold {Q.shape[1]} values per frame, robot '{robot.name}' has {robot.num_joints} joints")
-    if not np.all(np.isfinite(Q)):
-        raise InputError("joint values contain NaN or infinity")
+    bad_rows = np.nonzero(~np.all(np.isfinite(Q), axis=1))[0]
+    if len(bad_rows):
+        where = table or os.path.splitext(images[bad_rows[0]])[0] + " (joint file)"
+        raise InputError(f"joint values contain NaN or infinity: {where}, frame {os.path.basename(images[bad_rows[0]])}; fix or remove it")
+    for im in images:  # every image must decode and match the first one's size, before anything is written
+        img = read_image(im)
+        if img.shape[:2] != first.shape[:2]:
+            raise InputError(f"{im} is {img.shape[1]}x{img.shape[0]}, the first image is {first.shape[1]}x{first.shape[0]}; all frames need one size")
     os.makedirs(os.path.join(out, "images"), exist_ok=True)
     names = []
     for im in images:
