@@ -197,6 +197,20 @@ def test_calibrate_refine_records_the_refinement(good_episode, tmp_path):
     assert rec["T_cam_base"] != ref["T_cam_base_before"]
 
 
+def test_calibrate_says_where_results_went_and_replaces_stale_overlays(good_episode, tmp_path):
+    out = tmp_path / "o"
+    (out / "overlays").mkdir(parents=True)
+    stale = out / "overlays" / "00099.png"
+    stale.write_bytes(b"old")
+    mine = out / "notes.txt"
+    mine.write_text("keep")
+    r = run_cli("calibrate", good_episode, "--out", str(out), "--no-video", "--overlays", "2")
+    assert r.returncode == 0, r.stderr
+    assert not stale.exists() and mine.exists()
+    assert "were replaced" in r.stdout and "overlays: 2 PNGs" in r.stdout and "verdict:" in r.stdout
+    assert len(list((out / "overlays").glob("*.png"))) == 2
+
+
 def test_selftrain_errors_are_one_line(good_episode, tmp_path, random_model):
     _assert_one_line_error(run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r1"), "--method", "bogus"), "unknown self-training method")
     # an untrained model finds no keypoints that agree with one pose: nothing to learn from

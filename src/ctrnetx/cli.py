@@ -99,7 +99,14 @@ def calibrate_cmd(
     cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps)
     res = calibrate_episode(str(episode), str(out), str(model) if model else None, cfg, overlays=overlays, video=video)
     _print_calibration(res)
+    if res.get("replaced_earlier_files"):
+        typer.echo(f"{out} held an earlier calibration: its {res['replaced_earlier_files']} file(s) (calibration.json, overlays, video) were replaced")
     typer.echo(f"wrote {out / 'calibration.json'}")
+    ov = res.get("overlays", {})
+    if ov.get("pngs"):
+        typer.echo(f"overlays: {len(ov['pngs'])} PNGs in {out / 'overlays'}" + (f", video: {ov['video']}" if ov.get("video") else ""))
+    elif ov.get("skipped"):
+        typer.echo(f"no overlays: {ov['skipped']}")
 
 
 def _print_calibration(res: dict) -> None:

@@ -122,3 +122,21 @@ def unproject_points(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> 
     x = (uv[..., 0] - cx) / fx * depth
     y = (uv[..., 1] - cy) / fy * depth
     return torch.stack([x, y, depth], -1)
+
+
+def project_with_depth(T: np.ndarray, K: np.ndarray, p: np.ndarray, dist: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels `(..., 2)` and camera depths `(...,)` m of base-frame points `p (..., 3)` m under
+    `T (4, 4)` (camera <- base), `K (3, 3)` and OpenCV distortion `dist` (4, 5, 8, 12 or 14
+    coefficients, or None). The one numpy projection the pipeline uses, so that PnP, re-selection,
+    reprojection errors, pseudo-labels and overlays agree on the lens."""
+    c = np.asarray(p, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    z = c[..., 2]
+    if dist is not None and np.any(np.asarray(dist) != 0):
+        import cv2
+
+        flat = np.ascontiguousarray(c.reshape(-1, 1, 3))
+        uv = cv2.projectPoints(flat, np.zeros(3), np.zeros(3), np.asarray(K, dtype=np.float64), np.asarray(dist, dtype=np.float64))[0]
+        return uv.reshape(c.shape[:-1] + (2,)), z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K[0, 0] * c[..., 0] / z + K[0, 2], K[1, 1] * c[..., 1] / z + K[1, 2]], -1)
+    return uv, z

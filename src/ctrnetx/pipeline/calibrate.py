@@ -20,6 +20,7 @@ from tqdm import tqdm
 from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
 from ctrnetx.data.io import read_image, write_json
 from ctrnetx.errors import InputError
+from ctrnetx.geometry.intrinsics import project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model
@@ -66,16 +67,6 @@ class Calibration:
     T_cam_base: np.ndarray | None
     summary: dict
     frames: list[dict]
-
-
-def project_with_depth(T: np.ndarray, K: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels `(..., 2)` and camera depths `(...,)` m of base-frame points `p (..., 3)` m under
-    `T (4, 4)` (camera <- base) and pinhole `K (3, 3)`, no distortion."""
-    c = p @ T[:3, :3].T + T[:3, 3]
-    z = c[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K[0, 0] * c[..., 0] / z + K[0, 2], K[1, 1] * c[..., 1] / z + K[1, 2]], -1)
-    return uv, z
 
 
 def _in_frame(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -127,8 +118,8 @@ def _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px) -> PnPResult:
     return solve_pnp(kp3d[use], uv[use], K, conf[use], dist, reprojection_threshold_px=thr_px)
 
 
-def _reselect(T, kp3d, uv, conf, K, w, h, radius_px, min_conf) -> np.ndarray:
-    proj, z = project_with_depth(T, K, kp3d)
+def _reselect(T, kp3d, uv, conf, K, w, h, radius_px, min_conf, dist=None) -> np.ndarray:
+    proj, z = project_with_depth(T, K, kp3d, dist)
     close = np.linalg.norm(proj - uv, axis=-1) < radius_px
     return _in_frame(proj, z, w, h) & close & (conf >= min_conf)
 
@@ -317,7 +308,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         use = vis.keypoint_ok
         result = _solve_pooled(kp3d, det.uv, det.confidence, use, K, dist, thr)
         if result.ok and cfg.reselect:
-            use2 = _reselect(result.T_cam_obj, kp3d, det.uv, det.confidence, K, w, h, thr, cfg.reselect_min_confidence)
+            use2 = _reselect(result.T_cam_obj, kp3d, det.uv, det.confidence, K, w, h, thr, cfg.reselect_min_confidence, dist)
             r2 = _solve_pooled(kp3d, det.uv, det.confidence, use2, K, dist, thr)
             if r2.ok:
                 result, use = r2, use2
@@ -338,7 +329,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             use = vis.keypoint_ok[i]
             r = solve_pnp(kp3d[i][use], det.uv[i][use], K, det.confidence[i][use], dist, reprojection_threshold_px=thr)
             if r.ok and cfg.reselect:
-                use2 = _reselect(r.T_cam_obj, kp3d[i], det.uv[i], det.confidence[i], K, w, h, thr, cfg.reselect_min_confidence)
+                use2 = _reselect(r.T_cam_obj, kp3d[i], det.uv[i], det.confidence[i], K, w, h, thr, cfg.reselect_min_confidence, dist)
                 r2 = solve_pnp(kp3d[i][use2], det.uv[i][use2], K, det.confidence[i][use2], dist, reprojection_threshold_px=thr)
                 if r2.ok:
                     r, use = r2, use2
@@ -356,7 +347,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             summary["reason"] = "no frame had enough usable keypoints for PnP"
     # reprojection error of the used keypoints under the final estimate
     if T_final is not None and used.any():
-        proj, _ = project_with_depth(T_final, K, kp3d)
+        proj, _ = project_with_depth(T_final, K, kp3d, dist)
         err = np.linalg.norm(proj - det.uv, axis=-1)[used]
         summary["reprojection_error_px"] = {"mean": float(err.mean()), "median": float(np.median(err))}
     summary["frames_total"] = len(episode)
@@ -403,6 +394,23 @@ def calibration_json(cal: Calibration, robot: Robot, model_path: str | None) -> 
     }
 
 
+def remove_earlier_results(out_dir: str) -> int:
+    """Delete what an earlier calibration wrote into `out_dir` (calibration.json, overlay.mp4,
+    overlays/NNNNN.png) so that no stale overlay sits next to new results; other files are left
+    alone. Returns how many files were removed."""
+    import glob
+    import re
+
+    paths = [os.path.join(out_dir, n) for n in ("calibration.json", "overlay.mp4")]
+    paths += [p for p in glob.glob(os.path.join(out_dir, "overlays", "*.png")) if re.fullmatch(r"\d{5}\.png", os.path.basename(p))]
+    removed = 0
+    for p in paths:
+        if os.path.exists(p):
+            os.remove(p)
+            removed += 1
+    return removed
+
+
 def calibrate_episode(episode_dir: str, out_dir: str, model_path: str | None = None, cfg: CalibrationConfig | None = None, overlays: int = 12, video: bool = True, progress: bool = True) -> dict:
     """Calibrate the episode in `episode_dir`; write `out_dir/calibration.json` and overlays.
 
@@ -416,7 +424,10 @@ def calibrate_episode(episode_dir: str, out_dir: str, model_path: str | None = N
     model = load_model(model_path, robot.name)
     cal = calibrate(episode, robot, model, cfg, progress)
     os.makedirs(out_dir, exist_ok=True)
+    stale = remove_earlier_results(out_dir)
     result = calibration_json(cal, robot, model_path)
+    if stale:
+        result["replaced_earlier_files"] = stale
     write_json(os.path.join(out_dir, "calibration.json"), result)
     if cal.T_cam_base is None:
         raise InputError(f"no camera pose found: {cal.summary.get('reason')}; check that the robot is in view (wrote {os.path.join(out_dir, 'calibration.json')})")

@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from ctrnetx.data.episode import Episode
 from ctrnetx.data.io import read_image, write_image
+from ctrnetx.geometry.intrinsics import project_with_depth
 from ctrnetx.render.draw import draw_keypoints, draw_mask_outline, part_color, put_label
 from ctrnetx.render.synthetic import SyntheticRenderer
 from ctrnetx.robot.model import Robot
@@ -36,14 +37,15 @@ def overlay_frame(img: np.ndarray, mask: np.ndarray, uv: np.ndarray, used: np.nd
 def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int = 12, video: bool = True, progress: bool = True) -> dict:
     """Write `overlays/NNNNN.png` for `count` evenly spaced frames and `overlay.mp4` for all frames."""
     if robot.urdf.source_path is None:
-        return {}
+        return {"pngs": [], "skipped": f"robot '{robot.name}' was not loaded from a URDF file, so its meshes cannot be rendered"}
     T = cal.T_cam_base
     intr = episode.intrinsics
     renderer = SyntheticRenderer(robot, robot.urdf.source_path)
     kps = robot.keypoint_set(cal.summary["keypoint_set"])
     part_names = list(robot.part_names)
     colors = [part_color(part_names.index(p)) if p in part_names else (255, 255, 255) for p in kps.parts]
-    kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name).numpy()
+    shrink = float(cal.summary.get("keypoint_shrink", 1.0))  # the 3D points the estimate was fitted to
+    kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name, shrink=shrink).numpy()
     n = len(episode)
     pick = set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()) if count > 0 else set()
     frames = range(n) if video else sorted(pick)
@@ -52,8 +54,7 @@ def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int
     for i in tqdm(frames, desc="overlays", unit="frame", disable=None if progress else True):
         img = read_image(episode.image_path(i))
         mask = render_robot_mask(renderer, robot, episode.joints[i], intr, T)
-        c = kp3d[i] @ T[:3, :3].T + T[:3, 3]
-        proj = np.stack([intr.fx * c[:, 0] / c[:, 2] + intr.cx, intr.fy * c[:, 1] / c[:, 2] + intr.cy], -1)
+        proj, _ = project_with_depth(T, intr.K, kp3d[i], episode.distortion)
         fr = cal.frames[i]
         used = np.asarray(fr["used"], dtype=bool)
         vis = [p for p, d in fr["visibility"].items() if d["visible"]]

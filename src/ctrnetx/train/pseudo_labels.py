@@ -125,7 +125,7 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     if used.sum() < cfg.min_episode_keypoints or err_med > cfg.max_episode_error * diag:
         return None, {**record, "skipped": "too few keypoints agree with one pose"}
     kp3d = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), keypoint_set).numpy()
-    proj, z = project_with_depth(T_label, intr.K, kp3d)
+    proj, z = project_with_depth(T_label, intr.K, kp3d, ep.distortion)
     dist = np.linalg.norm(proj - det.uv, axis=-1)
     m = cfg.out_of_frame_margin * diag
     inside = (z > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] < intr.width - 0.5) & (proj[..., 1] >= -0.5) & (proj[..., 1] < intr.height - 0.5)
