@@ -13,7 +13,6 @@ DIR holds synthetic episodes with ground truth that are kept apart from the benc
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 

@@ -122,3 +122,22 @@ def test_intrinsics_reject_bad_values():
         Intrinsics(-1.0, 1.0, 0.0, 0.0, 10, 10)
     with pytest.raises(InputError, match="3x3"):
         Intrinsics.from_K([[1, 0], [0, 1]], 10, 10)
+
+
+def test_project_with_depth_applies_the_lens_like_opencv():
+    import cv2
+
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, 160], [0, 310, 120], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0.05, -0.02, 1.0]
+    p = rng.uniform(-0.3, 0.3, (4, 5, 3))
+    dist = np.array([-0.2, 0.05, 0.001, -0.002, 0.01])
+    uv, z = project_with_depth(T, K, p, dist)
+    ref = cv2.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), T[:3, 3], K, dist)[0].reshape(4, 5, 2)
+    assert uv.shape == (4, 5, 2) and np.allclose(uv, ref, atol=1e-9)
+    assert np.allclose(z, p[..., 2] + 1.0)
+    plain, _ = project_with_depth(T, K, p)
+    assert np.abs(plain - uv).max() > 1.0  # the lens moves points by pixels here
