@@ -211,6 +211,11 @@ def test_calibrate_says_where_results_went_and_replaces_stale_overlays(good_epis
     assert len(list((out / "overlays").glob("*.png"))) == 2
 
 
+def test_calibrate_on_a_dataset_root_says_it_holds_episodes(good_episode, tmp_path):
+    root = os.path.dirname(os.path.dirname(good_episode))
+    _assert_one_line_error(run_cli("calibrate", root, "--out", str(tmp_path / "o")), "holds 1", "episode_00000")
+
+
 def test_selftrain_errors_are_one_line(good_episode, tmp_path, random_model):
     _assert_one_line_error(run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r1"), "--method", "bogus"), "unknown self-training method")
     # an untrained model finds no keypoints that agree with one pose: nothing to learn from

@@ -75,7 +75,11 @@ def synth(
     if settings:
         cfg = apply_overrides(cfg, read_settings_file(str(settings)), locked=("regime", "width", "height", "frames"))
     generate(SynthJob(str(out), num, seed, robot, workers), cfg)
-    typer.echo(f"dataset ready: {out}")
+    if regime == "episode":
+        first = out / "episodes" / "episode_00000"
+        typer.echo(f"dataset ready: {num} episodes in {out / 'episodes'} (calibrate one: ctrnetx calibrate {first} --out RESULT; all: ctrnetx evaluate {out} --out REPORT)")
+    else:
+        typer.echo(f"dataset ready: {out} (frames in {out / 'frames'}; train with ctrnetx train keypoints --data {out})")
     if preview:
         typer.echo(f"preview: {write_preview(str(out), str(out / 'preview.png'))}")
 

@@ -76,6 +76,12 @@ def load_episode(root: str, expected_joint_names: list[str] | tuple[str, ...] | 
     """
     if not os.path.isdir(root):
         raise InputError(f"episode folder not found: {root}")
+    if not os.path.exists(os.path.join(root, "camera.json")):
+        import glob
+
+        inner = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "joints.csv"), recursive=True))
+        if inner:
+            raise InputError(f"{root} is not one episode but holds {len(inner)} (e.g. {inner[0]}); pass one of them, or use calibrate-all / evaluate on the folder")
     intr = Intrinsics.from_json_file(os.path.join(root, "camera.json"))
     with open(os.path.join(root, "camera.json")) as f:
         cam = json.load(f)
