@@ -15,7 +15,7 @@ FORBIDDEN = {
     "render": {"data", "codecs", "models", "pipeline", "train", "eval", "cli"},
     "data": {"codecs", "models", "pipeline", "train", "eval", "cli"},
     "models": {"data", "render", "pipeline", "train", "eval", "cli"},
-    "eval": {"models", "train", "cli"},
+    "eval": {"models", "pipeline", "train", "cli"},  # pipeline uses eval, never the reverse
     "pipeline": {"train", "cli"},
     "train": {"cli"},
 }
