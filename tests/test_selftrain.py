@@ -115,7 +115,10 @@ def test_episode_masks_are_read_at_the_mask_size_and_missing_ones_are_a_clear_er
     assert m.shape == (6, 60, 80) and 0.0 <= m.min() and m.max() <= 1.0
     assert abs(m[2].mean() - raw.mean()) < 0.01 and raw.mean() > 0.01  # area-averaged: same robot fraction
     (state,) = _prepare_states(load_model(None), [ep], panda, progress=False, mask_source="episode")
-    assert np.array_equal(state.teacher_masks, episode_masks(ep, *state.teacher_masks.shape[1:]))  # at the network's mask size
+    h, w = state.teacher_masks.shape[1:]
+    independent = cv2.resize(raw.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    assert np.allclose(state.teacher_masks[2], independent, atol=1e-6)  # the episode's own mask, at the network's mask size
+    assert not np.allclose(state.teacher_masks[2], state.teacher_masks[0])  # per frame, not one mask for all
     copy = str(tmp_path / "ep")
     shutil.copytree(full_episode, copy)
     os.remove(os.path.join(copy, "masks", os.path.basename(ep.mask_path(3))))
@@ -123,6 +126,9 @@ def test_episode_masks_are_read_at_the_mask_size_and_missing_ones_are_a_clear_er
         episode_masks(load_episode(copy, panda.joint_names), 60, 80)
     with pytest.raises(InputError, match="unknown mask source"):
         selftrain(SelfTrainConfig(episodes=[full_episode], out=str(tmp_path / "r"), mask_source="sam"), progress=False)
+    # a synthetic episode's masks/ are its ground truth: refused unless asked for by name
+    with pytest.raises(InputError, match="ground_truth.json"):
+        selftrain(SelfTrainConfig(episodes=[full_episode], out=str(tmp_path / "r2"), mask_source="episode"), progress=False)
 
 
 def test_a_diverged_solve_does_not_become_the_episode_estimate():

@@ -231,7 +231,7 @@ def selftrain_cmd(
     lr: Optional[float] = typer.Option(None, help="Learning rate (default 5e-5, Adam(W))."),
     frames_per_step: int = typer.Option(4, help="silhouette: frames of one episode per step."),
     pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="silhouette: weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only."),
-    masks: str = typer.Option("model", help="silhouette: robot masks to match, 'model' (the starting model's predictions) or 'episode' (each episode's masks/<image stem>.png, e.g. from a segmentation tool)."),
+    masks: str = typer.Option("model", help="silhouette: robot masks to match, 'model' (the starting model's predictions), 'episode' (each episode's masks/<image stem>.png, e.g. from a segmentation tool; refused for episodes with ground truth) or 'episode-ground-truth' (synthetic episodes' true masks, an oracle experiment)."),
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
     """Self-train the keypoint model on unlabelled episodes (images and joints) of your setup.

@@ -81,7 +81,7 @@ class SelfTrainConfig:
     train_backbone: bool = True  # False: only the decoder and heads learn (less to forget)
     anchor_weight: float = 0.0  # hold the part and mask heads to the teacher's outputs (BCE); 0 = free
     min_refined_iou: float = 0.3  # pseudo-labels only from episodes whose refined silhouette agrees this well with the masks
-    mask_source: str = "model"  # "model": the starting model's predicted masks; "episode": each episode's masks/ folder (e.g. from a segmentation tool)
+    mask_source: str = "model"  # "model": the starting model's predicted masks; "episode": each episode's masks/ folder (e.g. from a segmentation tool); "episode-ground-truth": the same for synthetic episodes, whose masks/ are the true silhouettes (an oracle experiment)
 
 
 @dataclass
@@ -103,7 +103,7 @@ def _load_episodes(paths: list[str], robot_ref: str) -> list[Episode]:
     return eps
 
 
-MASK_SOURCES = ("model", "episode")
+MASK_SOURCES = ("model", "episode", "episode-ground-truth")
 
 
 def episode_masks(ep: Episode, height: int, width: int) -> np.ndarray:
@@ -134,7 +134,7 @@ def _prepare_states(model: KeypointNet, episodes: list[Episode], robot, progress
             tqdm.write(f"skipping {ep.root}: no first estimate ({cal.summary.get('reason', 'too few keypoints')})")
             states.append(None)
             continue
-        masks = det.mask_prob if mask_source == "model" else episode_masks(ep, *det.mask_prob.shape[1:])
+        masks = det.mask_prob if mask_source == "model" else episode_masks(ep, *det.mask_prob.shape[1:])  # "episode" or its ground-truth variant
         state = _EpisodeState(ep, torch.tensor(cal.T_cam_base, dtype=torch.float64), masks)
         if refine:
             T_ref, rec = refine_pose(robot, cal.T_cam_base, ep.joints, masks, ep.intrinsics, keypoints=used_keypoints(cal, robot, model.cfg.keypoint_set, ep.joints, det))
@@ -270,6 +270,10 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
     robot_ref = model.cfg.robot
     robot = load_robot(robot_ref)
     episodes = _load_episodes(cfg.episodes, robot_ref)
+    if cfg.mask_source == "episode":
+        with_truth = [ep.root for ep in episodes if os.path.exists(os.path.join(ep.root, "ground_truth.json"))]
+        if with_truth:
+            raise InputError(f"{with_truth[0]} has ground_truth.json: its masks/ are the true silhouettes, which self-training must not read; use --masks episode-ground-truth to run that oracle experiment on purpose")
     os.makedirs(cfg.out, exist_ok=True)
     cfg_path = os.path.join(cfg.out, "config.json")
     ckpt_path = os.path.join(cfg.out, "checkpoint.pt")
