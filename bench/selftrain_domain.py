@@ -88,7 +88,7 @@ def main() -> None:
         print(f"self-training by pseudo-labels: {args.rounds} rounds x {args.steps} steps, {time.time() - t0:.0f} s; last round: " + ", ".join(f"{k} {sum(r.get(k, 0) for r in recs)}" for k in ("detected", "filled", "out_of_frame")) + f", {sum('skipped' in r for r in recs)} of {len(recs)} episodes without labels")
     else:
         w = args.pseudo_label_weight
-        r = selftrain(SelfTrainConfig(episodes=train_eps, out=args.run, init=args.init, steps=args.steps, lr=args.lr or 5e-5, refine_first=w > 0, pseudo_label_weight=w, anchor_weight=1.0 if w > 0 else 0.0, train_backbone=not args.heads_only, mask_source="episode" if args.episode_masks else "model"))
+        r = selftrain(SelfTrainConfig(episodes=train_eps, out=args.run, init=args.init, steps=args.steps, lr=args.lr or 5e-5, refine_first=w > 0, pseudo_label_weight=w, anchor_weight=1.0 if w > 0 else 0.0, train_backbone=not args.heads_only, mask_source="episode-ground-truth" if args.episode_masks else "model"))
         with open(os.path.join(args.run, "metrics.jsonl")) as f:
             used = [s for s in (json.loads(line) for line in f) if not s.get("skipped")]
         first, last = used[: max(1, len(used) // 10)], used[-max(1, len(used) // 10):]
