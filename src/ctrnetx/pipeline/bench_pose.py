@@ -75,8 +75,11 @@ def _oracle(ep, gt, robot, kp_set, noise_px, rng) -> Detections:
     return Detections(uv + rng.normal(0, noise_px, uv.shape), np.where(vis, 1.0, 0.0), np.ones((len(ep), len(robot.part_names))), np.zeros((len(ep), 1, 1)))
 
 
-def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str | None = None, progress: bool = True) -> dict:
+def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str | None = None, progress: bool = True, threads: int = 2) -> dict:
+    """Accuracy per set and variant, and ms / frame (detection plus the variant's PnP) measured
+    within each set on `threads` CPU threads."""
     sets = make_sets(cache, episodes, frames)
+    torch.set_num_threads(threads)  # fixed, so that ms / frame compares across machines with more cores
     robot = load_robot("panda")
     model = load_model(model_path)
     kp_set = model.cfg.keypoint_set
@@ -98,13 +101,13 @@ def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str |
             for dec in ("soft_argmax", "dark"):
                 t0 = time.perf_counter()
                 dets[dec] = run_detection(model, ep, CalibrationConfig(decoder=dec), progress=False)
-                timing.setdefault(f"detect-{dec}", []).append((time.perf_counter() - t0) / len(ep))
+                timing.setdefault((group, f"detect-{dec}"), []).append((time.perf_counter() - t0) / len(ep))
             runs = {name: (dets[v["decoder"]], resolve_config(CalibrationConfig(bootstrap=0, **v), model)) for name, v in VARIANTS.items()}
             runs["oracle"] = (_oracle(ep, gt, robot, kp_set, 1.5, rng), CalibrationConfig(mode="batch", visibility="none", bootstrap=0, confidence_threshold=0.5, keypoint_shrink=1.0))
             for name, (det, cfg) in runs.items():
                 t0 = time.perf_counter()
                 cal = calibrate_from_detections(ep, robot, kp_set, list(model.cfg.part_names), det, cfg)
-                timing.setdefault(name, []).append((time.perf_counter() - t0) / len(ep))
+                timing.setdefault((group, name), []).append((time.perf_counter() - t0) / len(ep))
                 for i, fr in enumerate(cal.frames):
                     T = cal.T_cam_base if cfg.mode == "batch" else (np.asarray(fr["T_cam_base"]) if fr.get("T_cam_base") is not None else None)
                     results.setdefault(group, {}).setdefault(name, []).append(add_error(T, T_true, eval_pts[i]))
@@ -112,11 +115,11 @@ def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str |
     for group, by_variant in results.items():
         for name, adds in by_variant.items():
             s = summarize_add(adds)
-            det_ms = 0.0 if name == "oracle" else 1000 * np.mean(timing[f"detect-{VARIANTS[name]['decoder']}"])
+            det_ms = 0.0 if name == "oracle" else 1000 * np.mean(timing[(group, f"detect-{VARIANTS[name]['decoder']}")])
             table.append({
                 "set": group, "variant": name, "frames": s["frames"], "auc": f"{s['auc_add'] * 100:.1f}",
                 "mean_add": f"{s['mean_add_m'] * 1000:.1f}", "median_add": f"{s['median_add_m'] * 1000:.1f}",
-                "success": f"{s['success_rate'] * 100:.0f}%", "ms_per_frame": f"{det_ms + 1000 * np.mean(timing[name]):.1f}",
+                "success": f"{s['success_rate'] * 100:.0f}%", "ms_per_frame": f"{det_ms + 1000 * np.mean(timing[(group, name)]):.1f}",
             })
     return {"sets": sets, "rows": table}
 
