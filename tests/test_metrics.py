@@ -49,3 +49,14 @@ def test_pose_errors_and_pck_and_iou():
     assert mask_iou(a, b) == pytest.approx(4 / 12)
     s = summarize_add([0.01, 0.03, np.inf])
     assert s["success_rate"] == pytest.approx(2 / 3) and s["mean_add_m"] == pytest.approx(0.02)
+
+
+def test_gallery_has_distinct_best_and_worst():
+    from ctrnetx.pipeline.evaluate import gallery_picks
+
+    picks = gallery_picks(list(range(10)), 3)
+    assert [t for t, _ in picks] == ["best"] * 3 + ["worst"] * 3
+    assert [s for _, s in picks] == [0, 1, 2, 9, 8, 7]
+    two = gallery_picks([0, 1], 3)
+    assert two == [("best", 0), ("worst", 1)]
+    assert gallery_picks([5], 3) == [("best", 5)]

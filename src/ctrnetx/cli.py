@@ -171,7 +171,7 @@ def evaluate_cmd(
 
     m = evaluate(str(data), str(out), list(mode), str(model) if model else None, keypoint_set, visibility)
     for name, s in m["modes"].items():
-        typer.echo(f"{name:6s}: AUC {s['auc_add'] * 100:.1f}, mean ADD {s['mean_add_m'] * 1000:.1f} mm, success {s['success_rate'] * 100:.0f}% over {s['frames']} frames")
+        typer.echo(f"{name:6s}: AUC {s['auc_add'] * 100:.1f}, mean ADD {s['mean_add_m'] * 1000:.1f} mm, median ADD {s['median_add_m'] * 1000:.1f} mm, a pose for {s['success_rate'] * 100:.0f}% of {s['frames']} frames (any error counts)")
     typer.echo(f"report: {m['report']}")
 
 

@@ -78,7 +78,7 @@ def write_report(out_dir: str, title: str, metrics: dict, command: str, gallery:
             "trans": f"{m.get('median_translation_m', float('nan')) * 1000:.1f}",
             "frames": m["frames"],
         })
-    lines.append(markdown_table(rows, [("mode", "mode"), ("auc", "AUC ADD (DREAM)"), ("auc_ctrnet", "AUC (successes only)"), ("mean", "mean ADD mm"), ("median", "median ADD mm"), ("success", "success"), ("rot", "median rot deg"), ("trans", "median trans mm"), ("frames", "frames")]))
+    lines.append(markdown_table(rows, [("mode", "mode"), ("auc", "AUC ADD (DREAM)"), ("auc_ctrnet", "AUC (successes only)"), ("mean", "mean ADD mm"), ("median", "median ADD mm"), ("success", "frames with a pose"), ("rot", "median rot deg"), ("trans", "median trans mm"), ("frames", "frames")]))
     lines += ["", "![ADD curve](add_curve.png)", "", "## Best and worst", ""]
     for caption, rel in gallery:
         lines.append(f"**{caption}**  \n![{caption}]({rel})\n")

@@ -33,6 +33,13 @@ def find_episodes(data: str) -> list[str]:
     return found
 
 
+def gallery_picks(scored: list, count: int) -> list[tuple[str, object]]:
+    """`(tag, item)` for a gallery from items sorted best first: up to `count` "best" from the
+    better half and up to `count` "worst" from the rest, worst first; no item is in both."""
+    k = min(count, (len(scored) + 1) // 2)
+    return [("best", s) for s in scored[:k]] + [("worst", s) for s in scored[k:][::-1][:count]]
+
+
 def evaluate(data: str, out: str, modes: list[str], model_path: str | None = None, keypoint_set: str = "dream", visibility: str = "builtin", gallery: int = 3, progress: bool = True) -> dict:
     episodes = find_episodes(data)
     os.makedirs(out, exist_ok=True)
@@ -75,7 +82,7 @@ def evaluate(data: str, out: str, modes: list[str], model_path: str | None = Non
     plot_add_curves(os.path.join(out, "add_curve.png"), {m: np.asarray(v) for m, v in per_mode_add.items()})
     pictures = []
     scored.sort(key=lambda x: x[0])
-    picks = [("best", s) for s in scored[:gallery]] + [("worst", s) for s in scored[::-1][:gallery]]
+    picks = gallery_picks(scored, gallery)
     seen = set()
     for tag, (add, mode, ep_dir, ep, robot, cal) in picks:
         key = (ep_dir, mode)
