@@ -162,3 +162,23 @@ def test_harness_has_a_row_per_clip_method(tiny_clip, tmp_path, panda):
         assert set(r["accuracy"]) == set(parts) and all(0.0 <= a <= 1.0 for a in r["accuracy"].values())
     table = summarize(rows, parts)
     assert "clip_coop" in table and "clip_full" in table
+
+
+def test_thresholds_come_from_the_shots_only(tiny_clip, tmp_path, panda, monkeypatch):
+    """'N shots' means N labelled frames: how many other frames are held out for reporting must
+    not change the thresholds."""
+    import ctrnetx.train.visibility as tv
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+
+    data = str(tmp_path / "frames")
+    generate(SynthJob(data, 10, seed=5, workers=1), config_from_options("partial", 96, 64, 3), progress=False)
+    parts = list(panda.part_names)
+    frames = tv.frames_from_datasets([data], parts)
+    split = tv.few_shot_split
+    got = []
+    for val in (1, 6):
+        monkeypatch.setattr(tv, "few_shot_split", lambda f, s, seed, _v=val: split(f, s, seed, val_frames=_v))
+        info = tv.train_clip_visibility(tiny_clip, frames, parts, str(tmp_path / f"ad{val}"), shots=1, epochs=1, progress=False)
+        assert info["val_frames"] == min(val, len(frames.paths) - info["train_frames"])
+        got.append(info["thresholds"])
+    assert got[0] == got[1]

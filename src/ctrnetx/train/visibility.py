@@ -2,8 +2,9 @@
 
 Labelled frames come from synthetic datasets (the engine's part labels) or from a CSV of a user's
 real frames (`image,part,visible`, image paths relative to the CSV). `shots` frames per part and
-class (visible / not visible) are drawn for training; other labelled frames (up to `val_frames`)
-choose each part's threshold. Only the adapters and thresholds are saved.
+class (visible / not visible) are drawn for training and choose each part's threshold; other
+labelled frames (up to `val_frames`) only report the accuracy. Only the adapters and thresholds
+are saved.
 """
 
 from __future__ import annotations
@@ -115,7 +116,10 @@ def train_clip_visibility(clip_path: str, frames: LabelledFrames, part_names: li
     clf.eval()
     with torch.no_grad():
         prob = clf(torch.stack([images[i] for i in va.tolist()])).numpy() if len(va) else np.zeros((0, len(part_names)))
-    clf.cfg.thresholds = choose_thresholds(prob, frames.labels[va]) if len(va) else [0.5] * len(part_names)
+        prob_shots = clf(torch.stack([images[i] for i in tr.tolist()])).numpy()
+    # thresholds from the shots alone, so that "N shots" means N labelled frames; the held-out
+    # frames only report the accuracy
+    clf.cfg.thresholds = choose_thresholds(prob_shots, frames.labels[tr])
     clf.save_adapters(out)
     acc = {p: float(((prob[:, j] >= clf.cfg.thresholds[j]) == frames.labels[va, j].astype(bool)).mean()) if len(va) else float("nan") for j, p in enumerate(part_names)}
     return {"method": method, "trainable_parameters": int(sum(p.numel() for p in clf.trainable_parameters())), "train_frames": int(len(tr)), "val_frames": int(len(va)), "train_seconds": round(train_s, 1), "val_accuracy": acc, "thresholds": clf.cfg.thresholds}
