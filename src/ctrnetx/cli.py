@@ -203,11 +203,12 @@ def demo_cmd(
     frames: int = typer.Option(40, help="Frames in the generated episode."),
     seed: int = typer.Option(7, help="Seed of the generated episode."),
     model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
+    view: str = typer.Option("full", help="full: the whole robot in view (what the built-in model handles best); partial: close cameras, parts leave the frame (harder)."),
 ) -> None:
-    """Generate a partial-view episode, calibrate it with the built-in model, report the error."""
+    """Generate an episode, calibrate it with the built-in model, report the error."""
     from ctrnetx.pipeline.demo import run_demo
 
-    r = run_demo(str(out), frames, seed, str(model) if model else None)
+    r = run_demo(str(out), frames, seed, str(model) if model else None, view=view)
     _print_calibration(r["result"])
     e = r["errors"]
     typer.echo(f"episode: {r['episode']} ({r['frames']} frames, robot parts visible in {r['frames_with_robot']})")

@@ -25,8 +25,9 @@ def derive_keypoint_labels(robot: Robot, meta: dict, seg_png: np.ndarray, set_na
     `meta`: the frame's JSON (joints, extra_joints, K, width, height, T_cam_base); `seg_png`:
     its `(H, W)` uint8 segmentation (0 background, 255 other objects, 1 + link index). A surface
     point counts as facing away when the cosine between its normal and the viewing ray exceeds
-    `back_facing_cos` (0.2: on 300 stored frames this agreed best with the generator's depth test,
-    87.6 % of in-frame keypoints against 67 % with the segmentation alone; grazing points stay visible).
+    `back_facing_cos` (0.2; grazing points stay visible). Against the generator's depth test
+    (`python bench/label_agreement.py`, 150 held-out frames each of seeds 99 full / 98 partial):
+    88.0 / 89.0 % of in-frame keypoints agree, against 67.3 / 75.7 % from the segmentation alone.
     Returns `{"uv": (K, 2) px, "depth_m": (K,), "in_frame": (K,), "occluded": (K,)}` as lists.
     """
     q = torch.tensor([meta["joints"]], dtype=torch.float64)
