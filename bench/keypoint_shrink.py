@@ -2,6 +2,8 @@
 keypoints are moved towards their link's mesh centroid by a factor `shrink` (1 = on the mesh),
 and the factor with the lowest median ADD. `--write` stores it beside the model
 (`MODEL.geometry.json`), where `ctrnetx calibrate` reads it (`CalibrationConfig.keypoint_shrink`).
+The best factor is used only when it differs from 1 by more than its spread over the episodes
+(1.48 MAD of each episode's best); otherwise 1 (no correction) is written.
 
     python bench/keypoint_shrink.py DIR [DIR ...] [--model MODEL] [--cache CACHE] [--write]
 
@@ -69,10 +71,15 @@ def main() -> None:
     spread = float(1.4826 * np.median(np.abs(per_episode - np.median(per_episode))))
     print(f"best keypoint_shrink {best} (median ADD {1000 * med.min():.1f} mm; 1.0 gives {1000 * med[-1]:.1f} mm) on {len(paths)} episodes")
     print(f"best factor per episode: {' '.join(f'{x:.1f}' for x in per_episode)}; spread (1.48 MAD) {spread:.2f} = keypoint_shrink_std")
+    # the factor is a constant fitted to our generator: use it only when it differs from 1 (no
+    # correction, keypoints on the mesh) by more than its spread over the tuning episodes
+    chosen = best if abs(best - 1.0) > spread else 1.0
+    print(f"chosen keypoint_shrink {chosen}" + ("" if chosen == best else f" (the best, {best}, is within its spread {spread:.2f} of 1)"))
     if args.write:
         out = detector_geometry_path(args.model)
         write_json(out, {
-            "keypoint_shrink": best,
+            "keypoint_shrink": chosen,
+            "best_on_tuning_episodes": best,
             "keypoint_shrink_std": round(spread, 3),
             "measured_on": [episode_name(p) for p in paths],
             "median_add_m": {f"{s:.1f}": float(m) for s, m in zip(GRID, med)},

@@ -221,3 +221,14 @@ def test_two_workers_make_the_same_data_as_one_in_a_process_that_used_torch(tmp_
         for a, b in zip(frame_paths(one, i), frame_paths(two, i)):
             with open(a, "rb") as fa, open(b, "rb") as fb:
                 assert fa.read() == fb.read(), f"{os.path.basename(a)} differs between 1 and 2 workers"
+
+
+def test_settings_set_an_optional_number():
+    from ctrnetx.errors import InputError
+    from ctrnetx.overrides import apply_overrides
+    from ctrnetx.pipeline.calibrate import CalibrationConfig
+
+    assert apply_overrides(CalibrationConfig(), {"keypoint_shrink": 1}).keypoint_shrink == 1.0
+    assert apply_overrides(CalibrationConfig(), {"keypoint_shrink": None}).keypoint_shrink is None
+    with pytest.raises(InputError, match="must be a number"):
+        apply_overrides(CalibrationConfig(), {"keypoint_shrink": "a lot"})

@@ -43,7 +43,8 @@ def apply_overrides(cfg, overrides: dict, where: str = "", locked: tuple[str, ..
     Top-level names in `locked` are refused (they have their own command-line options)."""
     if not isinstance(overrides, dict):
         raise InputError(f"settings{' for ' + where if where else ''} must be a mapping of names to values")
-    fields = {f.name for f in dataclasses.fields(cfg)}
+    types = {f.name: str(f.type) for f in dataclasses.fields(cfg)}
+    fields = set(types)
     changes = {}
     for key, value in overrides.items():
         name = f"{where}.{key}" if where else str(key)
@@ -52,6 +53,8 @@ def apply_overrides(cfg, overrides: dict, where: str = "", locked: tuple[str, ..
         if key not in fields:
             raise InputError(f"unknown setting {name}; known here: {', '.join(sorted(fields))}")
         current = getattr(cfg, key)
+        if current is None and value is not None and ("float" in types[key] or "int" in types[key]):
+            current = 0.0 if "float" in types[key] else 0  # an optional number left unset: coerce as that number
         if dataclasses.is_dataclass(current):
             changes[key] = apply_overrides(current, value, name)
         else:
