@@ -132,3 +132,18 @@ def test_image_degradation_noise_and_contrast_keep_their_meaning():
         dark, light = out[:, :80].mean(), out[:, 80:].mean()
         assert abs((dark + light) / 2 - 128) < 8  # contrast turns about the mean (white balance moves it a little)
         assert 0.5 * 128 - 8 < light - dark < 1.5 * 128 + 8
+
+
+def test_long_captions_wrap_inside_small_frames():
+    import cv2
+
+    from ctrnetx.render.draw import fit_label_lines, put_label
+
+    text = "episode_00000/000123.png: 18/27 keypoints used; parts seen: base arm end_effector"
+    lines = fit_label_lines(text, 312, 0.35)
+    assert len(lines) >= 2 and " ".join(lines) == text
+    assert all(cv2.getTextSize(ln, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)[0][0] <= 312 for ln in lines)
+    img = np.full((240, 320, 3), 200, np.uint8)
+    out = put_label(img, text)
+    assert out[200:].mean() == 200  # below the caption band, untouched
+    assert out[:20].mean() < 150  # the band is darkened behind the text

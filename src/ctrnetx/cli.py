@@ -200,7 +200,7 @@ def convert_cmd(
 @app.command("demo")
 def demo_cmd(
     out: Path = typer.Option(Path("demo_out"), help="Output folder."),
-    frames: int = typer.Option(40, help="Frames in the generated episode."),
+    frames: int = typer.Option(60, help="Frames in the generated episode."),
     seed: int = typer.Option(7, help="Seed of the generated episode."),
     model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
     view: str = typer.Option("full", help="full: the whole robot in view (what the built-in model handles best); partial: close cameras, parts leave the frame (harder)."),
@@ -214,7 +214,7 @@ def demo_cmd(
     typer.echo(f"episode: {r['episode']} ({r['frames']} frames, robot parts visible in {r['frames_with_robot']})")
     typer.echo(f"error against ground truth: ADD {e['add_m'] * 1000:.1f} mm, rotation {e['rotation_deg']:.2f} deg, translation {e['translation_m'] * 1000:.1f} mm")
     verdict = "good" if e["add_m"] < 0.02 else ("usable" if e["add_m"] < 0.05 else "poor: the estimate is off")
-    typer.echo(f"verdict: {verdict} (ADD under 20 mm is good, under 50 mm usable; accuracy per setting: README, Benchmarks)")
+    typer.echo(f"accuracy against the ground truth: {verdict} (ADD under 20 mm is good, under 50 mm usable; accuracy per setting: README, Benchmarks)")
     ov = r["result"].get("overlays", {})
     typer.echo(f"overlays: {os.path.join(str(out), 'calibration', 'overlays')}" + (f", video: {ov['video']}" if ov.get("video") else ""))
 

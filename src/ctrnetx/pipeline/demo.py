@@ -20,7 +20,7 @@ from ctrnetx.robot.spec import load_robot
 VIEWS = ("full", "partial")
 
 
-def run_demo(out: str, frames: int = 40, seed: int = 7, model_path: str | None = None, progress: bool = True, view: str = "full") -> dict:
+def run_demo(out: str, frames: int = 60, seed: int = 7, model_path: str | None = None, progress: bool = True, view: str = "full") -> dict:
     """Generate, calibrate, evaluate. Returns the errors and where things were written."""
     if view not in VIEWS:
         raise InputError(f"unknown view '{view}': use full or partial")

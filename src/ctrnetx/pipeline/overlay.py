@@ -58,7 +58,7 @@ def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int
         fr = cal.frames[i]
         used = np.asarray(fr["used"], dtype=bool)
         vis = [p for p, d in fr["visibility"].items() if d["visible"]]
-        label = f"{fr['image']}  used {used.sum()}/{len(used)}  visible: {', '.join(vis) if vis else 'none'}"
+        label = f"{fr['image']}: {used.sum()}/{len(used)} keypoints used; parts seen: {' '.join(vis) if vis else 'none'}"
         out = overlay_frame(img, mask, np.asarray(fr["keypoints"]), used, proj, colors, label)
         if i in pick:
             path = os.path.join(out_dir, "overlays", f"{i:05d}.png")

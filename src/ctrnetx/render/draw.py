@@ -40,10 +40,33 @@ def draw_mask_outline(img: np.ndarray, mask: np.ndarray, color=(255, 255, 0), th
     return out
 
 
-def put_label(img: np.ndarray, text: str, org=(4, 14), scale: float = 0.4) -> np.ndarray:
+def fit_label_lines(text: str, width: int, scale: float) -> list[str]:
+    """`text` broken at spaces into lines that each fit `width` px at font `scale` (a word
+    longer than the width gets a line of its own)."""
+    lines: list[str] = []
+    for word in text.split():
+        trial = f"{lines[-1]} {word}" if lines else word
+        if lines and cv2.getTextSize(trial, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] <= width:
+            lines[-1] = trial
+        else:
+            lines.append(word)
+    return lines
+
+
+def put_label(img: np.ndarray, text: str, org=(4, 4), scale: float | None = None) -> np.ndarray:
+    """Text in the top-left corner on a dark band, wrapped to the image width; the font scales
+    with the image (0.35 at 320 px wide) so captions stay readable on small frames."""
     out = img.copy()
-    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    h, w = out.shape[:2]
+    scale = scale if scale is not None else max(0.35, 0.35 * w / 320)
+    (_, th), base = cv2.getTextSize("Ag", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    step = th + base + 3
+    lines = fit_label_lines(text, w - 2 * org[0], scale)
+    band = out[: org[1] + step * len(lines) + 2]
+    band[:] = (band * 0.45).astype(out.dtype)
+    for i, line in enumerate(lines):
+        y = org[1] + th + 1 + i * step
+        cv2.putText(out, line, (org[0], y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
 
