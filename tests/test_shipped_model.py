@@ -26,3 +26,34 @@ def test_model_card_describes_the_shipped_model():
     text = open(card).read()
     for needed in ("ctrnetx train keypoints", "ctrnetx synth", "median", "PCK"):
         assert needed in text
+
+
+def test_shipped_model_detects_and_calibrates_a_full_view_episode(tmp_path, panda):
+    """An accuracy floor, not a benchmark: on a fixed full-view episode the shipped model's
+    keypoints land within a few pixels and the batch pose within centimetres; an untrained or
+    mismatched model misses both by far."""
+    import numpy as np
+
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.eval.episode_eval import episode_errors, load_ground_truth
+    from ctrnetx.geometry.intrinsics import project_with_depth
+    from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate
+
+    import dataclasses
+
+    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 16), p_episode_partial=0.0)
+    generate(SynthJob(str(tmp_path), 1, seed=7, workers=1), cfg, progress=False)
+    ep_dir = str(tmp_path / "episodes" / "episode_00000")
+    ep = load_episode(ep_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(ep_dir)["T_cam_base"])
+    model = load_model()
+    cal = calibrate(ep, panda, model, CalibrationConfig(bootstrap=0), progress=False)
+    assert cal.T_cam_base is not None
+    err = episode_errors(cal.T_cam_base, T_true, panda, ep.joints)
+    assert err["add_m"] < 0.1, err
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
+    ref, _ = project_with_depth(T_true, ep.intrinsics.K, kp3d)
+    used = np.array([f["used"] for f in cal.frames])
+    uv = np.array([f["keypoints"] for f in cal.frames])
+    assert np.median(np.linalg.norm(uv - ref, axis=-1)[used]) < 10.0

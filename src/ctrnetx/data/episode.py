@@ -76,7 +76,7 @@ def load_episode(root: str, expected_joint_names: list[str] | tuple[str, ...] | 
     """
     if not os.path.isdir(root):
         raise InputError(f"episode folder not found: {root}")
-    if not os.path.exists(os.path.join(root, "camera.json")):
+    if not os.path.exists(os.path.join(root, "camera.json")) and not os.path.exists(os.path.join(root, "joints.csv")):
         import glob
 
         inner = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "joints.csv"), recursive=True))
