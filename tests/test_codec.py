@@ -44,10 +44,16 @@ def test_dark_is_subpixel_and_argmax_is_not(codec):
 
 
 def test_soft_argmax_between(codec):
+    """On clean Gaussians soft-argmax is sub-cell (it averages over the peak), clearly better
+    than plain argmax, which is off by up to half a cell."""
     uv = _random_uv(50, 320, 240, margin=24, seed=1)
     hm = codec.encode(uv, torch.ones(1, 50, dtype=torch.bool), codec.heatmap_size(320, 240))
     soft, _ = codec.decode(hm, "soft_argmax")
-    assert ((soft - uv).norm(dim=-1) / 4).mean().item() < 0.5
+    arg, _ = codec.decode(hm, "argmax")
+    err_soft = ((soft - uv).norm(dim=-1) / 4).mean().item()
+    err_arg = ((arg - uv).norm(dim=-1) / 4).mean().item()
+    assert err_soft < 0.1
+    assert err_soft < 0.5 * err_arg
 
 
 def test_border_keypoints_fall_back_to_argmax(codec):

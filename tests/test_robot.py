@@ -72,9 +72,22 @@ def test_keypoint_sets(panda):
 
 
 def test_surface_keypoints_lie_on_links(panda):
+    """Each surface keypoint lies on a face of its own link's mesh (within 4 mm of a face's plane,
+    inside its bounding circle), and its outward normal points away from the link's centroid."""
     kp = panda.keypoint_set("surface")
     assert len(kp) == 4 * sum(1 for ln in panda.link_names if panda.meshes(ln))
     assert set(kp.parts) <= set(panda.part_names)
+    normals = panda.keypoint_normals("surface")
+    assert np.isfinite(normals).all()  # NaN = on no face of its link
+    outward = [(off - panda.link_centroid(ln)) @ n for ln, off, n in zip(kp.links, kp.offsets, normals)]
+    assert np.mean(np.array(outward) > 0) > 0.9
+    far = panda.keypoint_set("surface").offsets + 0.05 * normals  # 5 cm outside: on no face
+    from ctrnetx.robot.mesh import load_mesh, surface_normals_at
+
+    vm = panda.meshes(kp.links[0])[0]
+    v, f = load_mesh(vm.filename)
+    v = (v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3]
+    assert np.isnan(surface_normals_at(v, f, far[:1])).all()
 
 
 def test_keypoints_gradcheck(panda):
