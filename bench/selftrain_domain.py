@@ -34,8 +34,16 @@ def _row(name: str, m: dict) -> str:
 
 
 def _scores(data: str, out: str, model: str | None, cache: str | None) -> dict:
-    """`evaluate` in batch mode, read back from `cache/<name>.json` when there."""
-    path = os.path.join(cache, os.path.basename(os.path.abspath(data)) + ".json") if cache else None
+    """`evaluate` in batch mode, read back from the cache when there (keyed by the folder's full
+    path and the model file's contents, so two folders of one name or two models never share an entry)."""
+    import hashlib
+
+    from ctrnetx.models.store import default_model_path
+
+    with open(model or default_model_path(), "rb") as f:
+        weights = hashlib.sha256(f.read()).hexdigest()
+    key = hashlib.sha256(f"{os.path.abspath(data)}|{weights}".encode()).hexdigest()[:12]
+    path = os.path.join(cache, f"{os.path.basename(os.path.abspath(data))}_{key}.json") if cache else None
     if path and os.path.exists(path):
         with open(path) as f:
             return json.load(f)

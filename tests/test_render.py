@@ -1,3 +1,4 @@
+import pytest
 import numpy as np
 import pybullet as pb
 
@@ -147,3 +148,22 @@ def test_long_captions_wrap_inside_small_frames():
     out = put_label(img, text)
     assert out[200:].mean() == 200  # below the caption band, untouched
     assert out[:20].mean() < 150  # the band is darkened behind the text
+
+
+def test_missing_scikit_image_is_an_error_not_a_silent_change(monkeypatch):
+    import builtins
+
+    from ctrnetx.errors import InputError
+    from ctrnetx.render.randomize import builtin_photos
+
+    assert len(builtin_photos()) > 5
+    real_import = builtins.__import__
+
+    def no_skimage(name, *args, **kwargs):
+        if name == "skimage":
+            raise ImportError("no skimage")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_skimage)
+    with pytest.raises(InputError, match="scikit-image"):
+        builtin_photos()

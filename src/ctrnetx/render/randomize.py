@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ctrnetx.errors import InputError
+
 Range = tuple[float, float]
 
 
@@ -165,11 +167,12 @@ BUILTIN_PHOTO_NAMES = (
 
 
 def builtin_photos() -> list[str]:
-    """Paths of the real photos bundled with scikit-image (empty when it is not installed)."""
+    """Paths of the real photos bundled with scikit-image. Raises `InputError` when it is not
+    installed (a dependency of ctrnetx), rather than quietly rendering without photo backgrounds."""
     try:
         import skimage
     except ImportError:
-        return []
+        raise InputError("the built-in photo backgrounds need scikit-image (pip install scikit-image); or pass --backgrounds DIR, or set background.p_photo to 0") from None
     folder = os.path.join(os.path.dirname(skimage.__file__), "data")
     return [os.path.join(folder, n) for n in BUILTIN_PHOTO_NAMES if os.path.exists(os.path.join(folder, n))]
 
