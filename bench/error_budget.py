@@ -30,7 +30,7 @@ from ctrnetx.eval.metrics import add_error  # noqa: E402
 from ctrnetx.geometry.pnp import solve_pnp  # noqa: E402
 from ctrnetx.models.store import load_model  # noqa: E402
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, resolve_config  # noqa: E402
-from ctrnetx.pipeline.evaluate import find_episodes  # noqa: E402
+from ctrnetx.data.episode import find_episodes  # noqa: E402
 from ctrnetx.robot.spec import load_robot  # noqa: E402
 
 

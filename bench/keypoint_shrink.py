@@ -31,7 +31,7 @@ from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
 from ctrnetx.eval.metrics import add_error  # noqa: E402
 from ctrnetx.models.store import detector_geometry_path, load_model  # noqa: E402
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections  # noqa: E402
-from ctrnetx.pipeline.evaluate import find_episodes  # noqa: E402
+from ctrnetx.data.episode import find_episodes  # noqa: E402
 from ctrnetx.robot.spec import load_robot  # noqa: E402
 
 GRID = tuple(round(x, 2) for x in np.arange(0.0, 1.001, 0.1))

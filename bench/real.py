@@ -33,7 +33,7 @@ from ctrnetx.eval.metrics import add_error, pose_errors, summarize_add  # noqa: 
 from ctrnetx.models.store import load_model  # noqa: E402
 from ctrnetx.overrides import apply_overrides, read_settings_file  # noqa: E402
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, resolve_config  # noqa: E402
-from ctrnetx.pipeline.evaluate import find_episodes  # noqa: E402
+from ctrnetx.data.episode import find_episodes  # noqa: E402
 from ctrnetx.robot.spec import load_robot  # noqa: E402
 
 # CtRNet-X paper, Panda partial-view dataset (robot in view / in and out of view)

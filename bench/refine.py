@@ -17,7 +17,7 @@ from ctrnetx.data.episode import load_episode
 from ctrnetx.eval.episode_eval import episode_errors, load_ground_truth
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection, used_keypoints
-from ctrnetx.pipeline.evaluate import find_episodes
+from ctrnetx.data.episode import find_episodes
 from ctrnetx.pipeline.refine import RefineConfig, refine_pose
 from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, arm_links
 from ctrnetx.robot.spec import load_robot

@@ -22,7 +22,8 @@ import torch
 
 from ctrnetx.data.episode import load_episode, robot_ref_of
 from ctrnetx.models.store import model_metadata
-from ctrnetx.pipeline.evaluate import evaluate, find_episodes
+from ctrnetx.data.episode import find_episodes
+from ctrnetx.pipeline.evaluate import evaluate
 from ctrnetx.robot.spec import load_robot
 from ctrnetx.train.pseudo_labels import PseudoLabelConfig, selftrain_labels
 from ctrnetx.train.selftrain import SelfTrainConfig, selftrain

@@ -237,7 +237,7 @@ def selftrain_cmd(
 ) -> None:
     """Self-train the keypoint model on unlabelled episodes (images and joints) of your setup.
     Evaluate the result on other episodes."""
-    from ctrnetx.pipeline.evaluate import find_episodes
+    from ctrnetx.data.episode import find_episodes
 
     episodes = [ep for d in data for ep in find_episodes(str(d))]
     if method == "labels":

@@ -16,6 +16,7 @@ import csv
 import io
 import json
 import math
+import glob
 import os
 from dataclasses import dataclass
 
@@ -77,8 +78,6 @@ def load_episode(root: str, expected_joint_names: list[str] | tuple[str, ...] | 
     if not os.path.isdir(root):
         raise InputError(f"episode folder not found: {root}")
     if not os.path.exists(os.path.join(root, "camera.json")) and not os.path.exists(os.path.join(root, "joints.csv")):
-        import glob
-
         inner = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "joints.csv"), recursive=True))
         if inner:
             raise InputError(f"{root} is not one episode but holds {len(inner)} (e.g. {inner[0]}); pass one of them, or use calibrate-all / evaluate on the folder")
@@ -149,3 +148,13 @@ def write_episode_files(root: str, intr: Intrinsics, image_names: list[str], joi
     write_atomic_bytes(os.path.join(root, "joints.csv"), buf.getvalue().encode())
     key = "urdf" if robot_ref.endswith(".urdf") else ("spec" if robot_ref.endswith((".yaml", ".yml")) else "robot")
     write_json(os.path.join(root, "robot.json"), {key: robot_ref})
+
+
+def find_episodes(data: str) -> list[str]:
+    """Episode folders under `data` (the folder itself, `episodes/*`, or any child with joints.csv)."""
+    if os.path.exists(os.path.join(data, "joints.csv")):
+        return [data]
+    found = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(data, "**", "joints.csv"), recursive=True))
+    if not found:
+        raise InputError(f"no episodes under {data}: an episode folder holds camera.json, joints.csv and images/")
+    return found

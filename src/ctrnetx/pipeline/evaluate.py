@@ -3,7 +3,6 @@ rotation and translation errors, per frame and overall, with plots and a gallery
 
 from __future__ import annotations
 
-import glob
 import os
 import shutil
 import sys
@@ -12,8 +11,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ctrnetx.data.episode import load_episode, robot_ref_of
-from ctrnetx.errors import InputError
+from ctrnetx.data.episode import find_episodes, load_episode, robot_ref_of
 from ctrnetx.eval.episode_eval import load_ground_truth
 from ctrnetx.eval.metrics import add_error, pose_errors, summarize_add
 from ctrnetx.eval.report import plot_add_curves, write_per_frame_csv, write_report
@@ -21,16 +19,6 @@ from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate
 from ctrnetx.pipeline.overlay import write_overlays
 from ctrnetx.robot.spec import load_robot
-
-
-def find_episodes(data: str) -> list[str]:
-    """Episode folders under `data` (the folder itself, `episodes/*`, or any child with joints.csv)."""
-    if os.path.exists(os.path.join(data, "joints.csv")):
-        return [data]
-    found = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(data, "**", "joints.csv"), recursive=True))
-    if not found:
-        raise InputError(f"no episodes under {data}: an episode folder holds camera.json, joints.csv and images/")
-    return found
 
 
 def gallery_picks(scored: list, count: int) -> list[tuple[str, object]]:

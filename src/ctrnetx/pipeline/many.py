@@ -23,7 +23,7 @@ from ctrnetx.data.io import write_atomic_bytes, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate, calibration_json
-from ctrnetx.pipeline.evaluate import find_episodes
+from ctrnetx.data.episode import find_episodes
 from ctrnetx.robot.spec import load_robot
 
 SUMMARY_FIELDS = ["episode", "status", "reason", "verdict", "frames_total", "frames_used", "keypoints_used", "reprojection_px", "T_cam_base"]
