@@ -232,3 +232,17 @@ def test_settings_set_an_optional_number():
     assert apply_overrides(CalibrationConfig(), {"keypoint_shrink": None}).keypoint_shrink is None
     with pytest.raises(InputError, match="must be a number"):
         apply_overrides(CalibrationConfig(), {"keypoint_shrink": "a lot"})
+
+
+def test_full_view_camera_sees_every_point_even_when_sampling_fails(panda):
+    from ctrnetx.data.scenes import _inside, _project, camera_full
+    from ctrnetx.geometry.intrinsics import Intrinsics
+
+    intr = Intrinsics(200.0, 200.0, 159.5, 119.5, 320, 240)
+    q = torch.zeros(1, panda.num_joints, dtype=torch.float64)
+    pts = panda.forward_kinematics(q)[0, :, :3, 3].numpy()
+    for seed in range(3):
+        # a fill of 5 image widths can never be met: the sampler must still return a full view
+        T = camera_full(pts, intr, np.random.default_rng(seed), fill=(5.0, 5.0))
+        uv, z = _project(T, intr, pts)
+        assert _inside(uv, z, intr, 0.03).all()

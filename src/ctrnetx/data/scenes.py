@@ -152,7 +152,15 @@ def camera_full(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Gener
         uv, z = _project(T, intr, robot_points)
         if _inside(uv, z, intr, 0.03).all():
             return T
-    return T
+    # no sampled view held every point (e.g. a fill the image cannot give): step back along the
+    # last direction until one does, so that a "full" view is always full
+    for _ in range(30):
+        dist *= 1.25
+        T = _camera_pose(target + dist * direction, target, rng, 0.0)
+        uv, z = _project(T, intr, robot_points)
+        if _inside(uv, z, intr, 0.03).all():
+            return T
+    raise RuntimeError("camera_full found no camera pose that sees every robot point")
 
 
 def camera_partial(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Generator) -> np.ndarray:
