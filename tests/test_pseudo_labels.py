@@ -113,8 +113,7 @@ def test_loop_writes_a_model_resumes_and_refuses_other_settings(episode_dir, pan
     out = str(tmp_path / "run")
     cfg = PseudoLabelConfig(episodes=[episode_dir], out=out, rounds=1, steps_per_round=2, batch_size=2, checkpoint_every=1, min_labels_per_frame=1.0, min_episode_keypoints=6)
     r = selftrain_labels(cfg, [ep], progress=False)
-    if r["rounds"][0]["episodes_labelled"] == 0:
-        pytest.skip("the built-in model found no pose on this episode")
+    assert r["rounds"][0]["episodes_labelled"] == 1, r  # the built-in model labels this episode (a regression shows red)
     meta = model_metadata(os.path.join(out, "model.safetensors"))
     assert meta["selftrain_episodes"] == [os.path.abspath(episode_dir)] and meta["method"] == "labels"
     assert os.path.exists(os.path.join(out, "labels_0.npz")) and json.load(open(os.path.join(out, "labels_0.json")))[0]["episode"] == ep.root
@@ -148,9 +147,10 @@ def test_synthetic_frames_mix_into_batches_and_the_fraction_is_checked(episode_d
     generate(SynthJob(src, 4, seed=5, workers=1), config_from_options("full", 320, 240, 1), progress=False)
     cfg = PseudoLabelConfig(episodes=[episode_dir], out=str(tmp_path / "run"), rounds=1, steps_per_round=1, batch_size=2, min_labels_per_frame=1.0, min_episode_keypoints=6, source=[src])
     r = selftrain_labels(cfg, [ep], progress=False)
-    if r["rounds"][0]["episodes_labelled"] == 0:
-        pytest.skip("the built-in model found no pose on this episode")
-    assert os.path.exists(os.path.join(cfg.out, "model.safetensors"))
+    assert r["rounds"][0]["episodes_labelled"] == 1, r
+    before = load_model(None).state_dict()["heatmap_head.weight"]
+    after = load_model(os.path.join(cfg.out, "model.safetensors")).state_dict()["heatmap_head.weight"]
+    assert not torch.equal(before, after)  # a step was taken on the mixed batch
     with pytest.raises(InputError, match="source fraction"):
         selftrain_labels(dataclasses.replace(cfg, out=str(tmp_path / "run2"), source_fraction=1.0), [ep], progress=False)
     with pytest.raises(InputError, match="no labelled frames|not a synthetic dataset"):
