@@ -12,7 +12,8 @@ import torch
 
 from ctrnetx.data.episode import Episode
 from ctrnetx.models.store import default_model_path
-from ctrnetx.pipeline.calibrate import CalibrationConfig, project_with_depth, run_detection
+from ctrnetx.geometry.intrinsics import project_with_depth
+from ctrnetx.pipeline.calibrate import CalibrationConfig, run_detection
 from ctrnetx.pipeline.detect import Detections
 
 
@@ -28,7 +29,7 @@ def _cache_key(model_path: str | None, episode_dir: str, cfg: CalibrationConfig)
     path = model_path or default_model_path()
     with open(path, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()[:16]
-    fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}|{getattr(cfg, 'detect_scale', 1.0)}|{getattr(cfg, 'zoom', False)}"
+    fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}"
     return hashlib.sha256(fields.encode()).hexdigest()[:20]
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -29,7 +30,8 @@ from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
 from ctrnetx.eval.metrics import add_error  # noqa: E402
 from ctrnetx.geometry.pnp import solve_pnp  # noqa: E402
 from ctrnetx.models.store import load_model  # noqa: E402
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, resolve_config  # noqa: E402
+from ctrnetx.geometry.intrinsics import project_with_depth  # noqa: E402
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, resolve_config  # noqa: E402
 from ctrnetx.data.episode import find_episodes  # noqa: E402
 from ctrnetx.robot.spec import load_robot  # noqa: E402
 
@@ -68,15 +70,13 @@ def budget(path: str, model, model_path, cfg: CalibrationConfig, cache) -> dict:
     fine = confident & (err < 10)
     r = solve_pnp(kp3d[fine], det.uv[fine], ep.intrinsics.K, det.confidence[fine], ep.distortion, ransac=False)
     row["fine_only_mm"] = _add_mm(r.T_cam_obj, T_true, dream)
-    no_ee = CalibrationConfig(**{**cfg.__dict__})
-    ee_parts = [p for p in parts if p == "end_effector"]
-    if ee_parts:
+    if "end_effector" in parts:  # its part head says "not visible" everywhere; no re-selection to bring them back
         pp = det.part_prob.copy()
         pp[:, parts.index("end_effector")] = 0.0
-        det_no_ee = type(det)(det.uv, det.confidence, pp, det.mask_prob)
-        c2 = calibrate_from_detections(ep, robot, kps.name, parts, det_no_ee, CalibrationConfig(**{**no_ee.__dict__, "reselect": False}))
+        det_no_ee = replace(det, part_prob=pp)
+        c2 = calibrate_from_detections(ep, robot, kps.name, parts, det_no_ee, replace(cfg, reselect=False))
         row["no_end_effector_mm"] = _add_mm(c2.T_cam_base, T_true, dream)
-    c3 = calibrate_from_detections(ep, robot, kps.name, parts, det, CalibrationConfig(**{**cfg.__dict__, "keypoint_shrink": 1.0}))
+    c3 = calibrate_from_detections(ep, robot, kps.name, parts, det, replace(cfg, keypoint_shrink=1.0))
     row["on_mesh_mm"] = _add_mm(c3.T_cam_base, T_true, dream)
     # robot size: span of the projected surface points (fraction of the larger image side)
     surf, z = project_with_depth(T_true, ep.intrinsics.K, robot.keypoints(q, "surface").numpy())

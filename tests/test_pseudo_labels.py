@@ -16,7 +16,7 @@ from ctrnetx.data.episode import load_episode
 from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model, model_metadata
-from ctrnetx.pipeline.calibrate import project_with_depth
+from ctrnetx.geometry.intrinsics import project_with_depth
 from ctrnetx.pipeline.detect import Detections
 from ctrnetx.train.pseudo_labels import PseudoLabelConfig, PseudoLabelDataset, label_episode, selftrain_labels
 

@@ -82,12 +82,9 @@ def test_surface_keypoints_lie_on_links(panda):
     outward = [(off - panda.link_centroid(ln)) @ n for ln, off, n in zip(kp.links, kp.offsets, normals)]
     assert np.mean(np.array(outward) > 0) > 0.9
     far = panda.keypoint_set("surface").offsets + 0.05 * normals  # 5 cm outside: on no face
-    from ctrnetx.robot.mesh import load_mesh, surface_normals_at
+    from ctrnetx.robot.mesh import link_mesh, surface_normals_at
 
-    vm = panda.meshes(kp.links[0])[0]
-    v, f = load_mesh(vm.filename)
-    v = (v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3]
-    assert np.isnan(surface_normals_at(v, f, far[:1])).all()
+    assert np.isnan(surface_normals_at(*link_mesh(panda.meshes(kp.links[0])), far[:1])).all()
 
 
 def test_keypoints_gradcheck(panda):

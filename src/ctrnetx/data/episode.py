@@ -78,7 +78,7 @@ def load_episode(root: str, expected_joint_names: list[str] | tuple[str, ...] | 
     if not os.path.isdir(root):
         raise InputError(f"episode folder not found: {root}")
     if not os.path.exists(os.path.join(root, "camera.json")) and not os.path.exists(os.path.join(root, "joints.csv")):
-        inner = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "joints.csv"), recursive=True))
+        inner = _episodes_below(root)
         if inner:
             raise InputError(f"{root} is not one episode but holds {len(inner)} (e.g. {inner[0]}); pass one of them, or use calibrate-all / evaluate on the folder")
     intr = Intrinsics.from_json_file(os.path.join(root, "camera.json"))
@@ -150,11 +150,16 @@ def write_episode_files(root: str, intr: Intrinsics, image_names: list[str], joi
     write_json(os.path.join(root, "robot.json"), {key: robot_ref})
 
 
+def _episodes_below(folder: str) -> list[str]:
+    """Folders at any depth under `folder` that hold a joints.csv, sorted."""
+    return sorted(os.path.dirname(p) for p in glob.glob(os.path.join(folder, "**", "joints.csv"), recursive=True))
+
+
 def find_episodes(data: str) -> list[str]:
     """Episode folders under `data` (the folder itself, `episodes/*`, or any child with joints.csv)."""
     if os.path.exists(os.path.join(data, "joints.csv")):
         return [data]
-    found = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(data, "**", "joints.csv"), recursive=True))
+    found = _episodes_below(data)
     if not found:
         raise InputError(f"no episodes under {data}: an episode folder holds camera.json, joints.csv and images/")
     return found

@@ -41,7 +41,8 @@ def resize_uv(uv: np.ndarray, sx: float, sy: float) -> np.ndarray:
 
 
 class FrameDataset(torch.utils.data.Dataset):
-    """Items: image `(3, H, W)` float [0,1], uv `(K, 2)` input px, weight/in-frame/visible `(K,)`,
+    """Items: image `(3, H, W)` float [0,1], uv `(K, 2)` input px, weight/in-frame/visible `(K,)`
+    (`in_frame` = where the target has a peak: with `occluded_target="none"` hidden points get none),
     mask `(1, H, W)` float, parts `(P,)` float (visible labels)."""
 
     def __init__(self, meta_files: list[str], keypoint_set: str, part_names: list[str], input_size: tuple[int, int], augment: AugmentConfig | None = None, seed: int = 0, occluded_weight: float = 0.3, occluded_target: str = "peak"):

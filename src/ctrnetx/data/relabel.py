@@ -31,7 +31,8 @@ def derive_keypoint_labels(robot: Robot, meta: dict, seg_png: np.ndarray, set_na
     Returns `{"uv": (K, 2) px, "depth_m": (K,), "in_frame": (K,), "occluded": (K,)}` as lists.
     """
     q = torch.tensor([meta["joints"]], dtype=torch.float64)
-    xyz = robot.keypoints(q, set_name, meta.get("extra_joints") or None)  # (1, K, 3) base frame
+    T_base_link = robot.forward_kinematics(q, meta.get("extra_joints") or None)  # (1, L, 4, 4)
+    xyz = robot.keypoints(q, set_name, T_base_link=T_base_link)  # (1, K, 3) base frame
     T = torch.tensor(meta["T_cam_base"], dtype=torch.float64)
     p_cam = transform_points(T, xyz[0])
     K = torch.tensor(meta["K"], dtype=torch.float64)
@@ -41,7 +42,7 @@ def derive_keypoint_labels(robot: Robot, meta: dict, seg_png: np.ndarray, set_na
     in_frame = (z > 1e-3) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
     kps = robot.keypoint_set(set_name)
     normals = robot.keypoint_normals(set_name)  # (K, 3) link frame, NaN off the surface
-    R_base_link = robot.forward_kinematics(q)[0, [robot.link_index(ln) for ln in kps.links], :3, :3].numpy()
+    R_base_link = T_base_link[0, [robot.link_index(ln) for ln in kps.links], :3, :3].numpy()
     n_cam = np.einsum("ij,kjl,kl->ki", T[:3, :3].numpy(), R_base_link, np.nan_to_num(normals))
     ray = p_cam.numpy() / np.linalg.norm(p_cam.numpy(), axis=1, keepdims=True)
     back_facing = np.isfinite(normals[:, 0]) & ((n_cam * ray).sum(1) > back_facing_cos)

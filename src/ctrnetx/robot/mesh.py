@@ -85,6 +85,18 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 
     return pts[chosen]
 
 
+def link_mesh(visuals) -> tuple[np.ndarray, np.ndarray] | None:
+    """A link's visual meshes (`VisualMesh` list) merged into one mesh in the link frame:
+    `vertices (V, 3)` m and `faces (F, 3)`; None for a link without meshes."""
+    verts, faces, off = [], [], 0
+    for vm in visuals:
+        v, f = load_mesh(vm.filename)
+        verts.append((v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3])
+        faces.append(f + off)
+        off += len(v)
+    return (np.concatenate(verts), np.concatenate(faces)) if verts else None
+
+
 def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted centroid `(3,)` of a triangle mesh's surface (same units as `vertices`)."""
     tri = vertices[faces]  # (F, 3, 3)

@@ -65,7 +65,7 @@ class Robot:
     home_joint_values: tuple[float, ...] | None = None  # a typical working pose (rad), for sampling
     link_names: tuple[str, ...] = field(init=False)
     _joint_order: list = field(init=False, repr=False)
-    _centroids: dict = field(init=False, repr=False, default_factory=dict)
+    _mesh_geometry: dict = field(init=False, repr=False, default_factory=dict)  # cached centroids and keypoint normals
 
     def __post_init__(self) -> None:
         children: dict[str, list] = {}
@@ -238,47 +238,36 @@ class Robot:
         return (T[..., :3, :3] @ off.unsqueeze(-1)).squeeze(-1) + T[..., :3, 3]
 
     def _centroid(self, link: str, fallback: np.ndarray) -> np.ndarray:
-        if link not in self._centroids:
-            self._centroids[link] = self.link_centroid(link)
-        c = self._centroids[link]
+        c = self.link_centroid(link)
         return fallback if c is None else c
 
     def keypoint_normals(self, set_name: str) -> np.ndarray:
         """Outward surface normals `(K, 3)` of a keypoint set in each keypoint's link frame; NaN
         rows for keypoints that are not on their link's mesh surface (e.g. link origins)."""
         key = ("normals", set_name)
-        if key not in self._centroids:
-            from ctrnetx.robot.mesh import load_mesh, surface_normals_at
+        if key not in self._mesh_geometry:
+            from ctrnetx.robot.mesh import link_mesh, surface_normals_at
 
             kps = self.keypoint_set(set_name)
             normals = np.full((len(kps), 3), np.nan)
             for link in dict.fromkeys(kps.links):
-                rows = [i for i, ln in enumerate(kps.links) if ln == link]
-                verts, faces, off = [], [], 0
-                for vm in self.meshes(link):
-                    v, f = load_mesh(vm.filename)
-                    verts.append((v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3])
-                    faces.append(f + off)
-                    off += len(v)
-                if verts:
-                    normals[rows] = surface_normals_at(np.concatenate(verts), np.concatenate(faces), kps.offsets[rows])
-            self._centroids[key] = normals
-        return self._centroids[key]
+                mesh = link_mesh(self.meshes(link))
+                if mesh is not None:
+                    rows = [i for i, ln in enumerate(kps.links) if ln == link]
+                    normals[rows] = surface_normals_at(*mesh, kps.offsets[rows])
+            self._mesh_geometry[key] = normals
+        return self._mesh_geometry[key]
 
     def link_centroid(self, link: str) -> np.ndarray | None:
         """Area-weighted centroid `(3,)` m of a link's visual meshes in the link frame; None for a
         link without meshes."""
-        from ctrnetx.robot.mesh import load_mesh, surface_centroid
+        key = ("centroid", link)
+        if key not in self._mesh_geometry:
+            from ctrnetx.robot.mesh import link_mesh, surface_centroid
 
-        sums, total = np.zeros(3), 0.0
-        for vm in self.meshes(link):
-            v, f = load_mesh(vm.filename)
-            v = (v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3]
-            tri = v[f]
-            area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-            sums += surface_centroid(v, f) * area
-            total += area
-        return sums / total if total > 0 else None
+            mesh = link_mesh(self.meshes(link))
+            self._mesh_geometry[key] = surface_centroid(*mesh) if mesh is not None else None
+        return self._mesh_geometry[key]
 
     def meshes(self, link: str) -> list[VisualMesh]:
         """Visual meshes of a link (file, `T_link_mesh`, scale), for rendering."""

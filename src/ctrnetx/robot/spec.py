@@ -38,7 +38,7 @@ import numpy as np
 import yaml
 
 from ctrnetx.errors import InputError
-from ctrnetx.robot.mesh import load_mesh, sample_surface
+from ctrnetx.robot.mesh import link_mesh, sample_surface
 from ctrnetx.robot.model import KeypointSet, Robot
 from ctrnetx.robot.urdf import parse_urdf
 
@@ -80,17 +80,10 @@ def _part_for(link: str, parts: dict[str, tuple[str, ...]]) -> str:
 
 
 def _mesh_points(robot_urdf, link: str, n: int, seed: int) -> np.ndarray:
-    visuals = robot_urdf.links[link].visuals
-    if not visuals:
+    mesh = link_mesh(robot_urdf.links[link].visuals)
+    if mesh is None:
         raise InputError(f"cannot sample keypoints on link '{link}': it has no visual mesh")
-    verts, faces, off = [], [], 0
-    for vm in visuals:
-        v, f = load_mesh(vm.filename)
-        v = (v * vm.scale) @ vm.T_link_mesh[:3, :3].T + vm.T_link_mesh[:3, 3]
-        verts.append(v)
-        faces.append(f + off)
-        off += len(v)
-    return sample_surface(np.concatenate(verts), np.concatenate(faces), n, seed=seed)
+    return sample_surface(*mesh, n, seed=seed)
 
 
 def _build_set(name: str, entry: dict, urdf, parts, link_names, all_sets: dict) -> KeypointSet:

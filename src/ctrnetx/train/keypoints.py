@@ -52,7 +52,7 @@ class TrainKeypointsConfig:
     mask_weight: float = 0.5
     part_weight: float = 0.2
     occluded_weight: float = 0.3
-    occluded_target: str = "none"  # hidden in-frame keypoints: "none" teaches no peak there (v3), "peak" a peak (v1, v2)
+    occluded_target: str = "none"  # hidden in-frame keypoints: "none" teaches no peak there (v3 on), "peak" a peak (v1, v2)
     val_frames: int = 300
     val_every: int = 500
     checkpoint_every: int = 100

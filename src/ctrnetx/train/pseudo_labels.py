@@ -52,7 +52,8 @@ from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
 from ctrnetx.data.io import keep_jsonl_records, read_image, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model, save_model
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, project_with_depth, run_detection, used_keypoints
+from ctrnetx.geometry.intrinsics import project_with_depth
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection, used_keypoints
 from ctrnetx.pipeline.detect import Detections, network_input_size
 from ctrnetx.pipeline.refine import refine_pose
 from ctrnetx.robot.model import Robot
