@@ -246,3 +246,18 @@ def test_full_view_camera_sees_every_point_even_when_sampling_fails(panda):
         T = camera_full(pts, intr, np.random.default_rng(seed), fill=(5.0, 5.0))
         uv, z = _project(T, intr, pts)
         assert _inside(uv, z, intr, 0.03).all()
+
+
+def test_generation_leaves_no_temporary_files(tmp_path, monkeypatch):
+    import tempfile
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    generate(SynthJob(str(tmp_path / "out"), 2, seed=1, workers=1), config_from_options("full", 96, 72, 5), progress=False)
+    # only the shared caches (simplified meshes, texture files named by content) stay
+    assert sorted(os.listdir(scratch)) == ["ctrnetx-mesh-cache", "ctrnetx-texture-cache"]
+    textures = os.listdir(scratch / "ctrnetx-texture-cache")
+    generate(SynthJob(str(tmp_path / "again"), 2, seed=2, workers=1), config_from_options("full", 96, 72, 5), progress=False)
+    assert sorted(os.listdir(scratch)) == ["ctrnetx-mesh-cache", "ctrnetx-texture-cache"]
+    assert sorted(os.listdir(scratch / "ctrnetx-texture-cache")) == sorted(textures)

@@ -7,6 +7,7 @@ Labels per part: visible pixels, the pixels the part would cover unoccluded and 
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -85,6 +86,20 @@ def _link_pixel_counts(seg: np.ndarray, num_links: int) -> np.ndarray:
     return counts[2 : num_links + 2]
 
 
+def _texture_file(image: np.ndarray, cache_dir: str | None) -> str:
+    """A PNG of `image (H, W, 3) RGB` that the renderer can load, named by its content in a cache
+    folder (`cache_dir/textures`, else under the system temp directory): every generator and
+    worker shares one copy and nothing is left behind per run."""
+    folder = os.path.join(cache_dir, "textures") if cache_dir else os.path.join(tempfile.gettempdir(), "ctrnetx-texture-cache")
+    path = os.path.join(folder, hashlib.sha1(image.tobytes() + str(image.shape).encode()).hexdigest()[:20] + ".png")
+    if not os.path.exists(path):
+        os.makedirs(folder, exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.png"
+        cv2.imwrite(tmp, image[..., ::-1])
+        os.replace(tmp, path)
+    return path
+
+
 class SampleMaker:
     """Builds and labels synthetic samples; one per worker process (it owns a pybullet client)."""
 
@@ -99,15 +114,9 @@ class SampleMaker:
         coarse = RenderSettings(cfg.render.near_m, cfg.render.far_m, cfg.labels.aux_max_faces, cfg.render.cache_dir)
         self.aux_renderer = SyntheticRenderer(robot, robot.urdf.source_path, coarse, num_props=0)
         self.photos = list_photos(cfg.randomization.background.photo_dir)
-        self._tex_dir = tempfile.mkdtemp(prefix="ctrnetx-tex-")
         tex_rng = np.random.default_rng(12345)
-        self.textures, self.texture_images = [], []
-        for k in range(cfg.randomization.background.num_textures):
-            path = os.path.join(self._tex_dir, f"tex{k:02d}.png")
-            image = procedural_image(tex_rng, 128, 128)
-            cv2.imwrite(path, image[..., ::-1])
-            self.textures.append(path)
-            self.texture_images.append(image)
+        self.texture_images = [procedural_image(tex_rng, 128, 128) for _ in range(cfg.randomization.background.num_textures)]
+        self.textures = [_texture_file(image, cfg.render.cache_dir) for image in self.texture_images]
         # coarse meshes, posed per frame, for the robot's shadow on a table
         coarse = SilhouetteSettings(max_faces_per_mesh=cfg.render.coarse_max_faces, cache_dir=cfg.render.cache_dir)
         meshes = RobotMeshes(robot, coarse, [ln for ln in robot.link_names if robot.meshes(ln)])

@@ -164,9 +164,10 @@ class SyntheticRenderer:
 
         import cv2
 
-        path = os.path.join(tempfile.mkdtemp(prefix="ctrnetx-white-"), "white.png")
-        cv2.imwrite(path, np.full((4, 4, 3), 255, np.uint8))
-        return self._texture(path)
+        with tempfile.TemporaryDirectory(prefix="ctrnetx-white-") as folder:  # pybullet reads the file at load
+            path = os.path.join(folder, "white.png")
+            cv2.imwrite(path, np.full((4, 4, 3), 255, np.uint8))
+            return pb.loadTexture(path, physicsClientId=self.client)
 
     def _texture(self, path: str) -> int:
         if path not in self._textures:
