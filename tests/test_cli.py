@@ -19,7 +19,7 @@ def run_cli(*args, cwd=None):
 def test_help_lists_every_command():
     r = run_cli("--help")
     assert r.returncode == 0
-    for cmd in ("synth", "train", "calibrate", "demo", "robot", "selftrain", "convert", "evaluate"):
+    for cmd in ("synth", "train", "calibrate", "calibrate-all", "demo", "robot", "selftrain", "convert", "evaluate", "audit", "export"):
         assert cmd in r.stdout
     v = run_cli("--version")
     assert v.returncode == 0 and v.stdout.startswith("ctrnetx ")

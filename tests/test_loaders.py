@@ -134,3 +134,60 @@ def test_ctrnetx_panda_episode(synthetic_episode, panda, tmp_path):
     os.remove(tmp_path / "panda_1" / "panda_1_f2.png")
     with pytest.raises(InputError, match="missing"):
         convert(str(tmp_path / "panda_1"), "ctrnetx-panda", str(tmp_path / "ep2"), panda)
+
+
+def _make_droid_dir(ep, joints, vector, dst, serial="22008760"):
+    """A raw DROID episode: trajectory.h5 (joint positions, the camera's extrinsic per step), the
+    camera's MP4 and an intrinsics sidecar."""
+    import cv2
+    import h5py
+
+    os.makedirs(os.path.join(dst, "recordings", "MP4"))
+    with h5py.File(os.path.join(dst, "trajectory.h5"), "w") as f:
+        f["observation/robot_state/joint_positions"] = joints
+        f[f"observation/camera_extrinsics/{serial}_left"] = np.tile(np.asarray(vector, dtype=np.float64), (len(joints), 1))
+        f["observation/camera_extrinsics/99999999_left"] = np.zeros((len(joints), 6))  # another camera
+    intr = ep.intrinsics
+    writer = cv2.VideoWriter(os.path.join(dst, "recordings", "MP4", f"{serial}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 15.0, (intr.width, intr.height))
+    for i in range(len(joints)):
+        writer.write(cv2.imread(ep.image_path(i)))
+    writer.release()
+    with open(os.path.join(dst, "intrinsics.json"), "w") as f:
+        json.dump(intr.to_json(), f)
+    return os.path.join(dst, "intrinsics.json")
+
+
+def test_droid_episode_keeps_its_extrinsics_and_the_export_round_trips(synthetic_episode, panda, tmp_path):
+    pytest.importorskip("h5py")
+    pytest.importorskip("av")
+    from ctrnetx.data.conventions import T_cam_base_to_droid, read_dataset_extrinsics
+    from ctrnetx.pipeline.export import export_results
+
+    ep, T = _source(synthetic_episode, panda, str(tmp_path / "unused"))
+    sidecar = _make_droid_dir(ep, ep.joints, T_cam_base_to_droid(T), str(tmp_path / "droid"))
+    info = convert(str(tmp_path / "droid"), "droid", str(tmp_path / "eps" / "ep"), panda, intrinsics=sidecar)
+    assert info["frames"] == len(ep)
+    ext = read_dataset_extrinsics(str(tmp_path / "eps" / "ep"))
+    assert np.allclose(ext["T_cam_base"], T, atol=1e-9) and ext["droid_camera"] == "22008760_left"
+    assert not os.path.exists(tmp_path / "eps" / "ep" / "ground_truth.json")  # a dataset's claim, not a reference
+    # our estimate, exported in DROID's convention, read back by the converter
+    T_est = T.copy()
+    T_est[:3, 3] += [0.01, -0.02, 0.03]
+    os.makedirs(tmp_path / "results" / "ep")
+    with open(tmp_path / "results" / "ep" / "calibration.json", "w") as f:
+        json.dump({"T_cam_base": T_est.tolist()}, f)
+    export_results(str(tmp_path / "results"), "droid", str(tmp_path / "droid.json"), episodes_root=str(tmp_path / "eps"))
+    with open(tmp_path / "droid.json") as f:
+        row = json.load(f)["episodes"]["ep"]
+    assert row["camera"] == "22008760_left"
+    _make_droid_dir(ep, ep.joints, row["camera_extrinsics"], str(tmp_path / "droid2"))
+    convert(str(tmp_path / "droid2"), "droid", str(tmp_path / "back"), panda, intrinsics=sidecar)
+    assert np.allclose(read_dataset_extrinsics(str(tmp_path / "back"))["T_cam_base"], T_est, atol=1e-9)
+
+
+def test_ctrnetx_panda_episode_writes_dataset_extrinsics(synthetic_episode, panda, tmp_path):
+    from ctrnetx.data.conventions import read_dataset_extrinsics
+
+    ep, T = _make_ctrnetx_panda_dir(synthetic_episode, panda, str(tmp_path / "panda_1"))
+    convert(str(tmp_path / "panda_1"), "ctrnetx-panda", str(tmp_path / "ep"), panda)
+    assert np.allclose(read_dataset_extrinsics(str(tmp_path / "ep"))["T_cam_base"], T, atol=1e-9)

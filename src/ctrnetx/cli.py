@@ -143,18 +143,58 @@ def calibrate_all_cmd(
     visibility: str = typer.Option("builtin", help="builtin | none | clip:ADAPTERS"),
     overlays: int = typer.Option(0, help="Overlay PNGs per episode."),
     strict: bool = typer.Option(False, help="Exit with status 1 when any episode got no pose (for scripts)."),
+    engine: str = typer.Option("local", help="local (this process) or ray (one task per episode; pip install 'ctrnetx[ray]')."),
+    address: Optional[str] = typer.Option(None, help="ray: join this cluster (e.g. auto or ray://HEAD:10001); without it a local Ray is started."),
+    workers: Optional[int] = typer.Option(None, help="ray without --address: CPUs of the local Ray (default: all)."),
+    threads: Optional[int] = typer.Option(None, help="CPU threads per episode (default: all locally, 1 per Ray task)."),
 ) -> None:
     """Calibrate every episode under a folder; resumable, bad episodes are recorded, not fatal."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig
     from ctrnetx.pipeline.many import calibrate_all
 
-    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility), str(model) if model else None, overlays)
+    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility), str(model) if model else None, overlays, engine=engine, address=address, workers=workers, threads=threads)
+    if r["skipped"]:
+        typer.echo(f"{r['skipped']} episode(s) already calibrated with these settings and this model: kept")
     if r["redone"]:
         typer.echo(f"{r['redone']} earlier result(s) were made with other settings or another model and were calibrated again")
     typer.echo(f"{r['calibrated']}/{r['episodes']} episodes calibrated ({r['failed']} without a pose); summary: {r['summary']}")
     if strict and r["failed"]:
         typer.echo(f"--strict: {r['failed']} episode(s) failed; reasons in {r['summary']}", err=True)
         raise typer.Exit(1)
+
+
+@app.command("audit")
+def audit_cmd(
+    root: Path = typer.Argument(..., help="Folder of episodes, some with dataset_extrinsics.json (from ctrnetx convert)."),
+    out: Path = typer.Option(..., help="Report folder: audit.csv, report.md, pictures/."),
+    results: Optional[Path] = typer.Option(None, help="A calibrate-all output to reuse (results with the same settings and model)."),
+    model: Optional[Path] = typer.Option(None, help="Keypoint model (default: the built-in one)."),
+    visibility: str = typer.Option("builtin", help="builtin | none | clip:ADAPTERS"),
+    engine: str = typer.Option("local", help="local or ray (as in calibrate-all)."),
+    address: Optional[str] = typer.Option(None, help="ray: join this cluster; without it a local Ray is started."),
+    workers: Optional[int] = typer.Option(None, help="ray without --address: CPUs of the local Ray (default: all)."),
+) -> None:
+    """Compare each episode's dataset extrinsics with ours: agree / dataset suspect / ours suspect / undecided."""
+    from ctrnetx.pipeline.audit import audit
+    from ctrnetx.pipeline.calibrate import CalibrationConfig
+
+    r = audit(str(root), str(out), CalibrationConfig(visibility=visibility), None, str(model) if model else None, str(results) if results else None, engine, address, workers)
+    typer.echo(f"{r['episodes']} episode(s) audited: " + ", ".join(f"{n} {v}" for v, n in r["counts"].items() if n))
+    typer.echo(f"table: {r['csv']}; report with pictures: {r['report']}")
+
+
+@app.command("export")
+def export_cmd(
+    results: Path = typer.Argument(..., help="A calibrate-all (or calibrate) output folder."),
+    format: str = typer.Option("json", "--format", help="json | csv | droid"),
+    out: Path = typer.Option(..., help="File to write."),
+    episodes: Optional[Path] = typer.Option(None, help="droid: the episodes folder, to name each camera as DROID does (from dataset_extrinsics.json)."),
+) -> None:
+    """Write the estimated extrinsics as a table (json, csv: T_cam_base and T_base_cam) or in DROID's convention."""
+    from ctrnetx.pipeline.export import export_results
+
+    r = export_results(str(results), format, str(out), str(episodes) if episodes else None)
+    typer.echo(f"wrote {r['out']}: {r['episodes']} episode(s), {r['with_pose']} with a pose")
 
 
 @app.command("evaluate")
@@ -192,7 +232,7 @@ def convert_cmd(
     from ctrnetx.robot import load_robot
 
     info = convert(str(src), format, str(out), load_robot(robot), intrinsics=str(intrinsics) if intrinsics else None, camera=camera, stride=stride, K=str(K) if K else None, units=units)
-    typer.echo(f"wrote episode {out} ({info['frames']} frames" + (", with ground truth" if info.get("ground_truth") else "") + ")")
+    typer.echo(f"wrote episode {out} ({info['frames']} frames" + (", with ground truth" if info.get("ground_truth") else "") + (", with the dataset's own extrinsics" if info.get("dataset_extrinsics") else "") + ")")
     if info.get("note"):
         typer.echo(f"note: {info['note']}")
 

@@ -7,12 +7,15 @@ Formats:
   with forward kinematics (Kabsch), per frame; the median is stored.
 - `droid`: a raw DROID episode: `trajectory.h5` (joint positions) and one camera's MP4, with the
   intrinsics from a sidecar JSON (`{"K": ..., "width": W, "height": H}`), since the SVO files
-  need the ZED SDK. Frame i of the video is matched with step i of the trajectory.
+  need the ZED SDK. Frame i of the video is matched with step i of the trajectory. The camera
+  extrinsic DROID stores for that camera (`observation/camera_extrinsics/<serial>_left`, the
+  camera pose in the base frame) is written to `dataset_extrinsics.json` as `T_cam_base`
+  (`ctrnetx.data.conventions`), not as ground truth.
 - `ctrnetx-panda`: one episode folder of the CtRNet-X Panda dataset: `info.json` with
   `calibration_info.intrinsic` (3x3), `calibration_info.extrinsic` (`[[rx, ry, rz, tx, ty, tz]]`:
   axis-angle and translation in metres of the base in the camera frame, CtRNet's `cTr`) and
   `steps` (timestamp -> `img_file`, 7 `joint_angles`), images beside it. Frames keep the time order
-  of their timestamps; the extrinsic is written as ground truth.
+  of their timestamps; the extrinsic is written as ground truth and as the dataset's extrinsics.
 - `folder`: a plain folder of images, one joint file per image (`<stem>.txt` or `.npy`, or one
   `joints.csv`/`joints.txt` with a row per image in sorted image order) and a K text file.
 """
@@ -139,19 +142,22 @@ def convert_droid(src: str, out: str, robot: Robot, intrinsics_file: str | None,
     traj = os.path.join(src, "trajectory.h5")
     if not os.path.exists(traj):
         raise InputError(f"no trajectory.h5 in {src}")
-    with h5py.File(traj, "r") as f:
-        key = "observation/robot_state/joint_positions"
-        if key not in f:
-            raise InputError(f"{traj} has no {key}")
-        q_all = np.asarray(f[key], dtype=np.float64)
-    if q_all.ndim != 2 or q_all.shape[1] != robot.num_joints:
-        raise InputError(f"{traj}: joint positions have shape {q_all.shape}, robot '{robot.name}' has {robot.num_joints} joints")
     videos = sorted(glob.glob(os.path.join(src, "recordings", "MP4", "*.mp4")))
     videos = [v for v in videos if "stereo" not in os.path.basename(v)]
     if camera:
         videos = [v for v in videos if os.path.basename(v).startswith(camera)]
     if not videos:
         raise InputError(f"no MP4 recording{' for camera ' + camera if camera else ''} under {src}/recordings/MP4")
+    serial = os.path.splitext(os.path.basename(videos[0]))[0]
+    with h5py.File(traj, "r") as f:
+        key = "observation/robot_state/joint_positions"
+        if key not in f:
+            raise InputError(f"{traj} has no {key}")
+        q_all = np.asarray(f[key], dtype=np.float64)
+        ext_key = f"observation/camera_extrinsics/{serial}_left"
+        extrinsics = np.asarray(f[ext_key], dtype=np.float64) if ext_key in f else None
+    if q_all.ndim != 2 or q_all.shape[1] != robot.num_joints:
+        raise InputError(f"{traj}: joint positions have shape {q_all.shape}, robot '{robot.name}' has {robot.num_joints} joints")
     os.makedirs(os.path.join(out, "images"), exist_ok=True)
     names, joints = [], []
     with av.open(videos[0]) as container:
@@ -170,7 +176,29 @@ def convert_droid(src: str, out: str, robot: Robot, intrinsics_file: str | None,
     if not names:
         raise InputError(f"no frames decoded from {videos[0]}")
     write_episode_files(out, intr, names, np.asarray(joints), robot.joint_names, robot.name)
-    return {"frames": len(names), "source": os.path.abspath(src), "video": videos[0], "format": "droid"}
+    info = {"frames": len(names), "source": os.path.abspath(src), "video": videos[0], "format": "droid"}
+    if extrinsics is not None:
+        info["dataset_extrinsics"] = _write_droid_extrinsics(out, extrinsics, [int(n[:6]) for n in names], f"{serial}_left", traj)
+    return info
+
+
+def _write_droid_extrinsics(out: str, rows: np.ndarray, steps: list[int], name: str, traj: str) -> str:
+    """dataset_extrinsics.json from DROID's per-step camera extrinsics `rows (S, 6)` at the kept
+    `steps` (their median; how far they vary is recorded)."""
+    from ctrnetx.data.conventions import droid_to_T_cam_base, write_dataset_extrinsics
+
+    if rows.ndim != 2 or rows.shape[1] != 6 or rows.shape[0] <= max(steps):
+        raise InputError(f"{traj}: observation/camera_extrinsics/{name} has shape {rows.shape}; DROID stores 6 numbers per step")
+    kept = rows[steps]
+    finite = kept[np.all(np.isfinite(kept), axis=1)]
+    if not len(finite):
+        raise InputError(f"{traj}: observation/camera_extrinsics/{name} holds no finite values")
+    vector = np.median(finite, axis=0)
+    spread = float(np.abs(finite[:, :3] - vector[:3]).max())
+    return write_dataset_extrinsics(
+        out, droid_to_T_cam_base(vector), f"DROID trajectory.h5 observation/camera_extrinsics/{name} (median over {len(finite)} steps)",
+        droid_camera=name, droid_vector=[float(x) for x in vector], translation_spread_over_steps_m=spread,
+    )
 
 
 def convert_ctrnetx_panda(src: str, out: str, robot: Robot) -> dict:
@@ -204,8 +232,12 @@ def convert_ctrnetx_panda(src: str, out: str, robot: Robot) -> dict:
     T = np.eye(4)
     T[:3, :3] = axis_angle_to_matrix(torch.tensor(extrinsic[:3])).numpy()
     T[:3, 3] = extrinsic[3:]
-    write_json(os.path.join(out, "ground_truth.json"), {"T_cam_base": T.tolist(), "source": "CtRNet-X Panda dataset info.json calibration_info.extrinsic"})
-    return {"frames": len(frames), "source": os.path.abspath(src), "format": "ctrnetx-panda", "ground_truth": True}
+    source = "CtRNet-X Panda dataset info.json calibration_info.extrinsic"
+    write_json(os.path.join(out, "ground_truth.json"), {"T_cam_base": T.tolist(), "source": source})
+    from ctrnetx.data.conventions import write_dataset_extrinsics
+
+    write_dataset_extrinsics(out, T, source)
+    return {"frames": len(frames), "source": os.path.abspath(src), "format": "ctrnetx-panda", "ground_truth": True, "dataset_extrinsics": os.path.join(out, "dataset_extrinsics.json")}
 
 
 def _read_matrix(path: str, shape) -> np.ndarray:

@@ -250,6 +250,11 @@ def resolve_config(cfg: CalibrationConfig, model: KeypointNet) -> CalibrationCon
 
 def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: CalibrationConfig, progress: bool = True) -> Calibration:
     """Estimate `T_cam_base` for an episode (see the module docstring)."""
+    return calibrate_and_detections(episode, robot, model, cfg, progress)[0]
+
+
+def calibrate_and_detections(episode: Episode, robot: Robot, model: KeypointNet, cfg: CalibrationConfig, progress: bool = True) -> tuple[Calibration, Detections]:
+    """`calibrate`, also returning the detections it rests on (for checks against other poses)."""
     cfg = resolve_config(cfg, model)
     if cfg.mode not in MODES:
         raise InputError(f"unknown mode '{cfg.mode}': use batch or single")
@@ -279,7 +284,7 @@ def calibrate(episode: Episode, robot: Robot, model: KeypointNet, cfg: Calibrati
         T, record = refine_pose(robot, cal.T_cam_base, episode.joints, det.mask_prob, episode.intrinsics, RefineConfig(iterations=cfg.refine_steps), keypoints=used_keypoints(cal, robot, kps.name, episode.joints, det))
         cal.summary["refine"] = {**record, "T_cam_base_before": cal.T_cam_base.tolist()}
         cal.T_cam_base = T
-    return cal
+    return cal, det
 
 
 def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: CalibrationConfig, part_thresholds: list[float] | None = None) -> Calibration:
