@@ -261,3 +261,31 @@ def test_generation_leaves_no_temporary_files(tmp_path, monkeypatch):
     generate(SynthJob(str(tmp_path / "again"), 2, seed=2, workers=1), config_from_options("full", 96, 72, 5), progress=False)
     assert sorted(os.listdir(scratch)) == ["ctrnetx-mesh-cache", "ctrnetx-texture-cache"]
     assert sorted(os.listdir(scratch / "ctrnetx-texture-cache")) == sorted(textures)
+
+
+def test_partial_view_camera_is_never_a_rejected_one(panda, monkeypatch):
+    from ctrnetx.data import scenes
+    from ctrnetx.data.scenes import camera_partial
+    from ctrnetx.geometry.intrinsics import Intrinsics
+
+    intr = Intrinsics(200.0, 200.0, 159.5, 119.5, 320, 240)
+    pts = panda.forward_kinematics(torch.zeros(1, panda.num_joints, dtype=torch.float64))[0, :, :3, 3].numpy()
+    for seed in range(20):
+        T = camera_partial(pts, intr, np.random.default_rng(seed))
+        eye = -T[:3, :3].T @ T[:3, 3]
+        assert eye[2] >= 0.05 and np.linalg.norm(pts - eye, axis=1).min() >= 0.2
+    # when no position is clear (every check fails) it is an error, not the last rejected camera
+    monkeypatch.setattr(scenes, "_partial_eye_ok", lambda eye, points: False)
+    with pytest.raises(RuntimeError, match="camera_partial"):
+        camera_partial(pts, intr, np.random.default_rng(0))
+
+
+def test_joint_sampler_never_returns_an_implausible_draw(panda):
+    from ctrnetx.data.scenes import JointSamplingConfig, _plausible, sample_joints
+
+    cfg = JointSamplingConfig()
+    for seed in range(5):
+        assert _plausible(panda, sample_joints(panda, np.random.default_rng(seed), cfg), cfg)
+    impossible = JointSamplingConfig(min_link_gap_m=10.0)  # no pose keeps links 10 m apart
+    with pytest.raises(RuntimeError, match="no plausible joint vector"):
+        sample_joints(panda, np.random.default_rng(0), impossible, tries=5)

@@ -57,7 +57,9 @@ def sample_joints(robot: Robot, rng: np.random.Generator, cfg: JointSamplingConf
             q = rng.uniform(lo, hi)
         if _plausible(robot, q, cfg):
             return q
-    return q
+    if _plausible(robot, home, cfg):  # no draw was plausible: the (clipped) home pose
+        return home
+    raise RuntimeError(f"sample_joints found no plausible joint vector in {tries} draws, and the home pose is not plausible either")
 
 
 def sample_trajectory(robot: Robot, rng: np.random.Generator, frames: int, cfg: JointSamplingConfig, home: np.ndarray | None = None) -> np.ndarray:
@@ -181,7 +183,16 @@ def camera_partial(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Ge
         az = rng.uniform(-np.pi, np.pi)
         el = np.radians(rng.uniform(5, 75))
         eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        if eye[2] < 0.05 or np.min(np.linalg.norm(robot_points - eye, axis=1)) < 0.2:
-            continue
+        if _partial_eye_ok(eye, robot_points):
+            return _camera_pose(eye, target, rng, 8.0)
+    # no draw was usable: a view from above the front of the workspace, if that is clear
+    target = robot_points.mean(0)
+    eye = target + np.array([0.9, 0.0, 0.6])
+    if _partial_eye_ok(eye, robot_points):
         return _camera_pose(eye, target, rng, 8.0)
-    return _camera_pose(eye, target, rng, 8.0)
+    raise RuntimeError("camera_partial found no camera position above the table and clear of the robot")
+
+
+def _partial_eye_ok(eye: np.ndarray, robot_points: np.ndarray) -> bool:
+    """A close camera must sit above the table (z >= 5 cm) and at least 20 cm from the robot."""
+    return bool(eye[2] >= 0.05 and np.min(np.linalg.norm(robot_points - eye, axis=1)) >= 0.2)

@@ -118,6 +118,20 @@ def _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px) -> PnPResult:
     return solve_pnp(kp3d[use], uv[use], K, conf[use], dist, reprojection_threshold_px=thr_px)
 
 
+def _solve_and_reselect(kp3d, uv, conf, use, K, dist, w, h, thr_px, cfg: CalibrationConfig) -> tuple[PnPResult, np.ndarray]:
+    """PnP on the keypoints `use` selects, then (with `cfg.reselect`) once more on those whose
+    detection lies within `thr_px` of its projection under the first answer. Works on one frame
+    (`kp3d (K, 3)`, `uv (K, 2)`, `use (K,)`) or an episode pooled (`(T, K, ...)`). Returns the
+    result and the selection it was solved on."""
+    result = _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px)
+    if result.ok and cfg.reselect:
+        use2 = _reselect(result.T_cam_obj, kp3d, uv, conf, K, w, h, thr_px, cfg.reselect_min_confidence, dist)
+        r2 = _solve_pooled(kp3d, uv, conf, use2, K, dist, thr_px)
+        if r2.ok:
+            return r2, use2
+    return result, use
+
+
 def _reselect(T, kp3d, uv, conf, K, w, h, radius_px, min_conf, dist=None) -> np.ndarray:
     proj, z = project_with_depth(T, K, kp3d, dist)
     close = np.linalg.norm(proj - uv, axis=-1) < radius_px
@@ -310,13 +324,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     T_final: np.ndarray | None = None
     result: PnPResult | None = None
     if cfg.mode == "batch":
-        use = vis.keypoint_ok
-        result = _solve_pooled(kp3d, det.uv, det.confidence, use, K, dist, thr)
-        if result.ok and cfg.reselect:
-            use2 = _reselect(result.T_cam_obj, kp3d, det.uv, det.confidence, K, w, h, thr, cfg.reselect_min_confidence, dist)
-            r2 = _solve_pooled(kp3d, det.uv, det.confidence, use2, K, dist, thr)
-            if r2.ok:
-                result, use = r2, use2
+        result, use = _solve_and_reselect(kp3d, det.uv, det.confidence, vis.keypoint_ok, K, dist, w, h, thr, cfg)
         if result.ok:
             T_final = result.T_cam_obj
             summary["ransac_fallback"] = bool(result.extras.get("ransac_fallback", False))  # no consensus: solved on all points
@@ -331,13 +339,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             summary["reason"] = result.reason
     else:
         for i in range(len(episode)):
-            use = vis.keypoint_ok[i]
-            r = solve_pnp(kp3d[i][use], det.uv[i][use], K, det.confidence[i][use], dist, reprojection_threshold_px=thr)
-            if r.ok and cfg.reselect:
-                use2 = _reselect(r.T_cam_obj, kp3d[i], det.uv[i], det.confidence[i], K, w, h, thr, cfg.reselect_min_confidence, dist)
-                r2 = solve_pnp(kp3d[i][use2], det.uv[i][use2], K, det.confidence[i][use2], dist, reprojection_threshold_px=thr)
-                if r2.ok:
-                    r, use = r2, use2
+            r, use = _solve_and_reselect(kp3d[i], det.uv[i], det.confidence[i], vis.keypoint_ok[i], K, dist, w, h, thr, cfg)
             if r.ok:
                 T_frames[i] = r.T_cam_obj
                 used[i][use] = r.inliers
