@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
@@ -161,7 +162,13 @@ def test_calibrate_all_records_failures_and_resumes(good_episode, tmp_path, rand
     with open(out / "summary.csv") as f:
         rows = {row["episode"]: row for row in csv.DictReader(f)}
     assert rows["b"]["status"] == "error" and "camera" in rows["b"]["reason"]
-    assert rows["a"]["status"] in ("ok", "no_pose") and (out / "a" / "calibration.json").exists()
+    # a random network may or may not find a pose; either way the row must say which, consistently
+    with open(out / "a" / "calibration.json") as f:
+        res = json.load(f)
+    if res["T_cam_base"] is None:
+        assert rows["a"]["status"] == "no_pose" and rows["a"]["reason"] and rows["a"]["T_cam_base"] == ""
+    else:
+        assert rows["a"]["status"] == "ok" and np.allclose(json.loads(rows["a"]["T_cam_base"]), res["T_cam_base"], atol=1e-6)
     before = (out / "a" / "calibration.json").stat().st_mtime_ns
     assert run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model).returncode == 0
     assert (out / "a" / "calibration.json").stat().st_mtime_ns == before  # skipped, not redone

@@ -155,11 +155,30 @@ def test_harness_has_a_row_per_clip_method(tiny_clip, tmp_path, panda):
     generate(SynthJob(data, 10, seed=5, workers=1), config_from_options("partial", 96, 64, 3), progress=False)
     parts = list(panda.part_names)
     frames = frames_from_datasets([data], parts)
-    rows = run_harness(frames, frames, parts, [2], 1, clip_path=tiny_clip, work_dir=str(tmp_path / "work"))
+    from ctrnetx.data.io import read_image
+    from ctrnetx.models.store import load_model
+    from ctrnetx.pipeline.detect import detect
+    from ctrnetx.train.visibility import LabelledFrames
+
+    def subset(idx):
+        return LabelledFrames([frames.paths[i] for i in idx], frames.labels[idx], frames.known[idx])
+
+    train, test = subset(np.arange(0, 6)), subset(np.arange(6, 10))  # disjoint: scored on frames no method saw
+    rows = run_harness(train, test, parts, [2], 1, clip_path=tiny_clip, work_dir=str(tmp_path / "work"))
     methods = [r["method"] for r in rows]
     assert methods == ["builtin", "cnn", "clip_coop", "clip_full", "clip_lora"]
     for r in rows:
-        assert set(r["accuracy"]) == set(parts) and all(0.0 <= a <= 1.0 for a in r["accuracy"].values())
+        assert set(r["accuracy"]) == set(parts)
+        for j, p in enumerate(parts):  # a share of the known test labels, nothing else
+            n = int(test.known[:, j].sum())
+            assert abs(r["accuracy"][p] * n - round(r["accuracy"][p] * n)) < 1e-9
+    # the built-in row, recomputed here from the network's part head on the test frames
+    net = load_model(None)
+    prob = detect(net, [read_image(x) for x in test.paths]).part_prob
+    for j, p in enumerate(parts):
+        pred = prob[:, list(net.cfg.part_names).index(p)] >= 0.5
+        known = test.known[:, j]
+        assert rows[0]["accuracy"][p] == pytest.approx(float((pred == test.labels[:, j].astype(bool))[known].mean()))
     table = summarize(rows, parts)
     assert "clip_coop" in table and "clip_full" in table
 

@@ -29,6 +29,34 @@ def partial_set(tmp_path_factory):
     return out, cfg
 
 
+def _pybullet_keypoints(panda, q, set_name):
+    """Keypoints `(K, 3)` in the base frame from pybullet's own forward kinematics of the URDF
+    (link frame poses), independent of `Robot.forward_kinematics`."""
+    import pybullet as pb
+    from scipy.spatial.transform import Rotation
+
+    c = pb.connect(pb.DIRECT)
+    try:
+        body = pb.loadURDF(panda.urdf.source_path, useFixedBase=True, physicsClientId=c)
+        info = [pb.getJointInfo(body, j, physicsClientId=c) for j in range(pb.getNumJoints(body, physicsClientId=c))]
+        joint_index = {i[1].decode(): i[0] for i in info}
+        link_index = {i[12].decode(): i[0] for i in info}
+        for name, value in zip(panda.joint_names, q):
+            pb.resetJointState(body, joint_index[name], float(value), physicsClientId=c)
+        kps = panda.keypoint_set(set_name)
+        pts = []
+        for link, offset in zip(kps.links, kps.offsets):
+            if link in link_index:
+                state = pb.getLinkState(body, link_index[link], computeForwardKinematics=True, physicsClientId=c)
+                pos, R = np.array(state[4]), Rotation.from_quat(state[5]).as_matrix()
+            else:  # the root link: the base frame itself
+                pos, R = np.zeros(3), np.eye(3)
+            pts.append(pos + R @ offset)
+        return np.array(pts)
+    finally:
+        pb.disconnect(c)
+
+
 def test_keypoint_labels_match_fk_projection(partial_set, panda):
     out, _ = partial_set
     checked = 0
@@ -37,11 +65,11 @@ def test_keypoint_labels_match_fk_projection(partial_set, panda):
             meta = json.load(f)
         K, T = np.array(meta["K"]), np.array(meta["T_cam_base"])
         for set_name in ("ctrnetx", "dream"):
-            pts = panda.keypoints(torch.tensor([meta["joints"]], dtype=torch.float64), set_name)[0].numpy()
+            pts = _pybullet_keypoints(panda, meta["joints"], set_name)
             uv, z = _project(T, K, pts)
             kp = meta["keypoints"][set_name]
             in_frame = np.asarray(kp["in_frame"])
-            assert np.allclose(np.asarray(kp["uv"])[in_frame], uv[in_frame], atol=1e-3)
+            assert np.allclose(np.asarray(kp["uv"])[in_frame], uv[in_frame], atol=2e-3)  # pybullet computes in float32
             expect_in = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 159.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 119.5)
             assert (in_frame == expect_in).all()
             assert not np.asarray(kp["occluded"])[~in_frame].any()

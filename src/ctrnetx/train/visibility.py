@@ -79,7 +79,7 @@ def few_shot_split(frames: LabelledFrames, shots: int, seed: int, val_frames: in
             idx = np.flatnonzero(frames.known[:, p] & (frames.labels[:, p] == cls))
             if len(idx):
                 train.update(rng.choice(idx, size=min(shots, len(idx)), replace=False).tolist())
-    rest = np.array([i for i in rng.permutation(len(frames.paths)) if i not in train])
+    rest = np.array([i for i in rng.permutation(len(frames.paths)) if i not in train], dtype=int)  # int even when empty
     return np.array(sorted(train), dtype=int), rest[:val_frames]
 
 
