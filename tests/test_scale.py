@@ -116,6 +116,14 @@ def test_audit_flags_moved_extrinsics_and_agrees_with_true_ones(dataset, tmp_pat
     assert "ep0_moved" in report and "pictures/" in report
 
 
+def test_audit_on_ray_gives_the_same_verdicts(dataset, tmp_path):
+    pytest.importorskip("ray")
+    r = audit(str(dataset), str(tmp_path / "audit"), CalibrationConfig(), progress=False, engine="ray", workers=2)
+    with open(r["csv"]) as f:
+        verdicts = {row["episode"]: row["verdict"] for row in csv.DictReader(f)}
+    assert verdicts == {"ep0_true": "agree", "ep1_true": "agree", "ep0_moved": "dataset suspect", "ep1_moved": "dataset suspect"}
+
+
 def test_audit_reuses_calibrate_all_results(dataset, tmp_path):
     cfg = CalibrationConfig()
     calibrate_all(str(dataset), str(tmp_path / "cal"), cfg, progress=False)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 
@@ -27,6 +29,16 @@ def keep_jsonl_records(path: str, keep) -> None:
     with open(path) as f:
         lines = [line for line in f if line.strip() and keep(json.loads(line))]
     write_atomic_bytes(path, "".join(lines).encode())
+
+
+def write_csv(path: str, fields: list[str], rows: list[dict]) -> None:
+    """Write `rows` (dicts; missing fields empty, extra keys ignored) as a CSV with header
+    `fields`, atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
+    w.writeheader()
+    w.writerows([{k: r.get(k, "") for k in fields} for r in rows])
+    write_atomic_bytes(path, buf.getvalue().encode())
 
 
 def write_json(path: str, obj, compact: bool = False) -> None:

@@ -22,9 +22,7 @@ agree, a picture of one frame with both poses side by side.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import os
 
 import cv2
@@ -33,7 +31,7 @@ import torch
 
 from ctrnetx.data.conventions import read_dataset_extrinsics
 from ctrnetx.data.episode import load_episode, robot_ref_of
-from ctrnetx.data.io import read_image, write_atomic_bytes, write_image
+from ctrnetx.data.io import read_image, write_atomic_bytes, write_csv, write_image
 from ctrnetx.errors import InputError
 from ctrnetx.eval.metrics import mask_iou, rotation_error_deg, translation_error_m
 from ctrnetx.geometry.intrinsics import project_with_depth
@@ -207,12 +205,8 @@ def audit(root: str, out: str, cfg: CalibrationConfig | None = None, audit_cfg: 
     for t, row in map_tasks(audit_task, tasks, args, engine, address, workers, threads or 1, on_error=fail, desc="audit", progress=progress):
         rows[t.rel] = row
     ordered = [rows[t.rel] for t in tasks]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=AUDIT_FIELDS, lineterminator="\n")
-    w.writeheader()
-    w.writerows([{k: r.get(k, "") for k in AUDIT_FIELDS} for r in ordered])
     csv_path = os.path.join(out, "audit.csv")
-    write_atomic_bytes(csv_path, buf.getvalue().encode())
+    write_csv(csv_path, AUDIT_FIELDS, ordered)
     report = os.path.join(out, "report.md")
     write_atomic_bytes(report, _report(ordered, out).encode())
     counts = {v: sum(r["verdict"] == v for r in ordered) for v in (*VERDICTS, "error")}

@@ -10,18 +10,16 @@ recorded with its reason and the run goes on. `OUT/summary.csv` lists every epis
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 import hashlib
-import io
 import json
 import os
 
 import numpy as np
 
 from ctrnetx.data.episode import find_episodes, load_episode, robot_ref_of
-from ctrnetx.data.io import write_atomic_bytes, write_json
+from ctrnetx.data.io import write_csv, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate, calibration_json
@@ -145,11 +143,7 @@ def calibrate_all(root: str, out: str, cfg: CalibrationConfig, model_path: str |
     for t, row in map_tasks(calibrate_task, todo, args, engine, address, workers, threads or 1, on_error=error_row, desc="calibrate", progress=progress):
         rows[t.rel] = row
     ordered = [rows[t.rel] for t in tasks]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
-    w.writeheader()
-    w.writerows(ordered)
-    write_atomic_bytes(os.path.join(out, "summary.csv"), buf.getvalue().encode())
+    write_csv(os.path.join(out, "summary.csv"), SUMMARY_FIELDS, ordered)
     ok = sum(r["status"] == "ok" for r in ordered)
     return {"episodes": len(ordered), "calibrated": ok, "failed": len(ordered) - ok, "redone": redone, "skipped": len(tasks) - len(todo), "summary": os.path.join(out, "summary.csv")}
 
