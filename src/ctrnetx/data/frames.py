@@ -19,6 +19,7 @@ from ctrnetx.data.augment import AugmentConfig, augment_sample
 from ctrnetx.data.io import read_image, read_mask
 from ctrnetx.data.relabel import derive_keypoint_labels
 from ctrnetx.errors import InputError
+from ctrnetx.geometry.intrinsics import in_image, rescale_pixels
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
 
@@ -37,7 +38,7 @@ def list_frames(folders: list[str]) -> list[str]:
 
 def resize_uv(uv: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Pixel coordinates after resizing an image by (sx, sy), pixel centres at integers."""
-    return np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], -1)
+    return rescale_pixels(uv, sx, sy)
 
 
 class FrameDataset(torch.utils.data.Dataset):
@@ -93,7 +94,7 @@ class FrameDataset(torch.utils.data.Dataset):
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, i])
             rgb, mask, uv = augment_sample(rng, rgb, mask, uv, self.augment)
-        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height - 0.5)
+        inside = in_image(uv, self.width, self.height)
         in_frame = in_frame & inside
         visible = in_frame & ~occluded
         weight = np.where(visible, 1.0, np.where(in_frame, self.occluded_weight, 1.0))  # out of frame: learn "no peak"

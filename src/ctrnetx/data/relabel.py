@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ctrnetx.geometry.intrinsics import project_points
+from ctrnetx.geometry.intrinsics import in_image, project_points
 from ctrnetx.geometry.se3 import transform_points
 from ctrnetx.robot.model import Robot
 
@@ -39,7 +39,7 @@ def derive_keypoint_labels(robot: Robot, meta: dict, seg_png: np.ndarray, set_na
     uv = project_points(p_cam, K).numpy()
     z = p_cam[:, 2].numpy()
     w, h = int(meta["width"]), int(meta["height"])
-    in_frame = (z > 1e-3) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    in_frame = in_image(uv, w, h, z, min_depth=1e-3)
     kps = robot.keypoint_set(set_name)
     normals = robot.keypoint_normals(set_name)  # (K, 3) link frame, NaN off the surface
     R_base_link = T_base_link[0, [robot.link_index(ln) for ln in kps.links], :3, :3].numpy()

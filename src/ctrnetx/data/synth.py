@@ -22,7 +22,7 @@ from ctrnetx.data.scenes import (
     camera_partial,
     sample_intrinsics,
 )
-from ctrnetx.geometry.intrinsics import Intrinsics
+from ctrnetx.geometry.intrinsics import Intrinsics, in_image
 from ctrnetx.render.randomize import (
     Randomization,
     background_image,
@@ -326,7 +326,7 @@ class SampleMaker:
         intr = scene.intr
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = np.stack([intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy], -1)
-        in_frame = (z > 1e-3) & (uv[:, 0] >= -0.5) & (uv[:, 0] < intr.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < intr.height - 0.5)
+        in_frame = in_image(uv, intr.width, intr.height, z, min_depth=1e-3)
         occluded = np.zeros(len(kp), dtype=bool)
         for i in np.nonzero(in_frame)[0]:
             u = int(np.clip(np.rint(uv[i, 0]), 0, intr.width - 1))

@@ -99,6 +99,25 @@ class Intrinsics:
         return cls.from_K(d["K"], d["width"], d["height"])
 
 
+def in_image(uv, width: int, height: int, z=None, min_depth: float = 0.0):
+    """Which pixel coordinates `uv (..., 2)` fall inside a `width` x `height` image (u in
+    [-0.5, W - 0.5), v likewise); with depths `z (...)`, also in front of the camera (z > min_depth).
+    numpy arrays or torch tensors."""
+    inside = (uv[..., 0] >= -0.5) & (uv[..., 0] < width - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < height - 0.5)
+    return inside if z is None else inside & (z > min_depth)
+
+
+def rescale_pixels(uv, sx: float, sy: float):
+    """Pixel coordinates `uv (..., 2)` after resizing the image by `(sx, sy)`, pixel centres at
+    integers: `(uv + 0.5) * s - 0.5`. numpy arrays or torch tensors (dtype kept)."""
+    if isinstance(uv, torch.Tensor):
+        scale = torch.tensor([sx, sy], dtype=uv.dtype, device=uv.device)
+    else:
+        uv = np.asarray(uv)
+        scale = np.array([sx, sy], dtype=uv.dtype if uv.dtype.kind == "f" else np.float64)
+    return (uv + 0.5) * scale - 0.5
+
+
 def project_points(p_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Project camera-frame points `(..., N, 3)` (m) with K `(..., 3, 3)` to pixels `(..., N, 2)`.
 

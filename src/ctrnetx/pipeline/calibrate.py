@@ -20,7 +20,7 @@ from tqdm import tqdm
 from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
 from ctrnetx.data.io import read_image, write_json
 from ctrnetx.errors import InputError
-from ctrnetx.geometry.intrinsics import project_with_depth
+from ctrnetx.geometry.intrinsics import in_image, project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model
@@ -70,7 +70,7 @@ class Calibration:
 
 
 def _in_frame(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray:
-    return (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < h - 0.5)
+    return in_image(uv, w, h, z)
 
 
 def run_detection(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, progress: bool = True, part_classifier=None) -> Detections:

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
+from ctrnetx.geometry.intrinsics import rescale_pixels
 from ctrnetx.models.inference import inference_model
 from ctrnetx.models.keypoint_net import KeypointNet
 
@@ -51,5 +52,5 @@ def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark") 
     uv, conf = codec.decode(out.heatmaps, decoder)
     sx, sy = size[0] / w, size[1] / h
     uv = uv.numpy().astype(np.float64)
-    uv_orig = np.stack([(uv[..., 0] + 0.5) / sx - 0.5, (uv[..., 1] + 0.5) / sy - 0.5], -1)
+    uv_orig = rescale_pixels(uv, 1.0 / sx, 1.0 / sy)
     return Detections(uv_orig, conf.numpy(), torch.sigmoid(out.part_logits).numpy(), torch.sigmoid(out.mask_logits[:, 0]).numpy())

@@ -52,7 +52,7 @@ from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
 from ctrnetx.data.io import keep_jsonl_records, read_image, write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model, save_model
-from ctrnetx.geometry.intrinsics import project_with_depth
+from ctrnetx.geometry.intrinsics import in_image, project_with_depth, rescale_pixels
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection, used_keypoints
 from ctrnetx.pipeline.detect import Detections, network_input_size
 from ctrnetx.pipeline.refine import refine_pose
@@ -129,13 +129,14 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     proj, z = project_with_depth(T_label, intr.K, kp3d, ep.distortion)
     dist = np.linalg.norm(proj - det.uv, axis=-1)
     m = cfg.out_of_frame_margin * diag
-    inside = (z > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] < intr.width - 0.5) & (proj[..., 1] >= -0.5) & (proj[..., 1] < intr.height - 0.5)
+    inside = in_image(proj, intr.width, intr.height, z)
     detected = used & inside & (dist < cfg.label_radius * diag)
     far_out = (z > 0) & ((proj[..., 0] < -m) | (proj[..., 0] > intr.width + m) | (proj[..., 1] < -m) | (proj[..., 1] > intr.height + m))
     h, w = det.mask_prob.shape[1:]
     grown = cv2.dilate((det.mask_prob > 0.5).astype(np.uint8).transpose(1, 2, 0), np.ones((5, 5), np.uint8)).reshape(h, w, -1).transpose(2, 0, 1)
-    mu = np.clip(np.round((np.nan_to_num(proj[..., 0]) + 0.5) * w / intr.width - 0.5), 0, w - 1).astype(int)
-    mv = np.clip(np.round((np.nan_to_num(proj[..., 1]) + 0.5) * h / intr.height - 0.5), 0, h - 1).astype(int)
+    at_mask = np.round(rescale_pixels(np.nan_to_num(proj), w / intr.width, h / intr.height))
+    mu = np.clip(at_mask[..., 0], 0, w - 1).astype(int)
+    mv = np.clip(at_mask[..., 1], 0, h - 1).astype(int)
     frame = np.broadcast_to(np.arange(len(ep))[:, None], mu.shape)
     filled = ~detected & inside & (grown[frame, mv, mu] > 0) if cfg.fill_weight > 0 else np.zeros_like(detected)
     out = ~detected & far_out & (cfg.out_of_frame_weight > 0)
@@ -180,7 +181,7 @@ class PseudoLabelDataset(torch.utils.data.Dataset):
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, k, 7])
             rgb, mask, uv = augment_sample(rng, rgb, mask, uv, self.augment)
-        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height - 0.5)
+        inside = in_image(uv, self.width, self.height)
         in_frame = lab.in_frame[i] & inside
         weight = lab.weight[i].copy()
         moved_out = lab.in_frame[i] & ~inside  # the augmentation pushed a labelled point out: "no peak" is then right

@@ -46,6 +46,7 @@ from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
 from ctrnetx.data.io import keep_jsonl_records, read_image, read_mask, write_json
 from ctrnetx.errors import InputError
+from ctrnetx.geometry.intrinsics import in_image, rescale_pixels
 from ctrnetx.geometry.pnp_torch import gauss_newton_pnp, reprojection_residuals
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model, save_model
@@ -160,14 +161,14 @@ def pseudo_label_loss(
     z = p[..., 2]
     uv = torch.stack([intr.fx * p[..., 0] / z.clamp_min(1e-6) + intr.cx, intr.fy * p[..., 1] / z.clamp_min(1e-6) + intr.cy], -1)
     h, w = masks.shape[1:]
-    valid = (z > 1e-3) & (uv[..., 0] > -0.5) & (uv[..., 0] < intr.width - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < intr.height - 0.5)
-    mu = ((uv[..., 0] + 0.5) * w / intr.width - 0.5).round().long().clamp(0, w - 1)
-    mv = ((uv[..., 1] + 0.5) * h / intr.height - 0.5).round().long().clamp(0, h - 1)
+    valid = in_image(uv, intr.width, intr.height, z, min_depth=1e-3)
+    at_mask = rescale_pixels(uv, w / intr.width, h / intr.height).round().long()
+    mu, mv = at_mask[..., 0].clamp(0, w - 1), at_mask[..., 1].clamp(0, h - 1)
     frame = torch.arange(len(kp3d))[:, None].expand_as(mu)
     grown = torch.nn.functional.max_pool2d(torch.from_numpy(masks).float()[:, None], 5, stride=1, padding=2)[:, 0]
     valid &= grown[frame, mv, mu] > 0.5
     sx, sy = size[0] / intr.width, size[1] / intr.height
-    uv_in = torch.stack([(uv[..., 0] + 0.5) * sx - 0.5, (uv[..., 1] + 0.5) * sy - 0.5], -1).float()
+    uv_in = rescale_pixels(uv, sx, sy).float()
     hm = heatmaps.float()
     target = codec.encode(uv_in, valid, (hm.shape[-1], hm.shape[-2]))
     per_kp = ((hm - target) ** 2).mean((-2, -1))
@@ -198,7 +199,7 @@ def selftrain_step(
     codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     uv_in, conf = codec.decode_differentiable(out.heatmaps)
     sx, sy = size[0] / intr.width, size[1] / intr.height
-    uv = torch.stack([(uv_in[..., 0] + 0.5) / sx - 0.5, (uv_in[..., 1] + 0.5) / sy - 0.5], -1).double()  # original px
+    uv = rescale_pixels(uv_in, 1.0 / sx, 1.0 / sy).double()  # original px
     kps = robot.keypoint_set(model.cfg.keypoint_set)
     vis = decide("builtin", list(model.cfg.part_names), torch.sigmoid(out.part_logits).detach().numpy(), list(kps.parts), conf.detach().numpy(), cfg.part_threshold, cfg.confidence_threshold)
     use = torch.from_numpy(vis.keypoint_ok)
