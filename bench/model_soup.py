@@ -1,0 +1,39 @@
+"""Average the weights of keypoint models that share an architecture and a training lineage (a
+"model soup"): one file, the same speed as each, often better than each on data none was tuned on.
+
+    python bench/model_soup.py OUT.safetensors MODEL.safetensors MODEL.safetensors [...]
+
+Floating-point tensors (weights and BatchNorm statistics) are averaged; integer ones are taken
+from the first model. Score the result like any model (`bench/real.py --model OUT`).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+from safetensors.torch import load_file
+
+from ctrnetx.models.store import load_model, save_model
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out")
+    ap.add_argument("models", nargs="+")
+    args = ap.parse_args()
+    if len(args.models) < 2:
+        ap.error("give at least two models")
+    model = load_model(args.models[0])
+    states = [load_file(p) for p in args.models]
+    if any(set(s) != set(states[0]) for s in states):
+        raise SystemExit("error: the models have different tensors; a soup needs one architecture")
+    soup = {k: (sum(s[k].double() for s in states) / len(states)).to(v.dtype) if v.is_floating_point() else v for k, v in states[0].items()}
+    model.load_state_dict(soup)
+    save_model(model, args.out)
+    print(f"wrote {args.out}: the mean of {len(states)} models")
+
+
+if __name__ == "__main__":
+    torch.set_grad_enabled(False)
+    main()
