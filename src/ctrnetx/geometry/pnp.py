@@ -120,7 +120,38 @@ def solve_pnp(
     """Robust PnP. See the module docstring for conventions. When RANSAC finds no consensus the
     pose is solved on all points and `extras["ransac_fallback"]` is True.
 
-    Raises `ValueError` naming the argument for inputs of the wrong shape or type."""
+    Three steps: an initial pose (RANSAC SQPnP, else SQPnP on all points), weighted
+    Levenberg-Marquardt on its inliers with one re-selection of inliers under the refined pose,
+    and the covariance of the result. Raises `ValueError` naming the argument for inputs of the
+    wrong shape or type."""
+    obj, img, K, w, dist_cv = _checked_inputs(object_points, image_points, K, weights, dist)
+    n = len(obj)
+    finite = np.isfinite(obj).all(1) & np.isfinite(img).all(1) & np.isfinite(w) & (w > 0)
+    inliers = np.zeros(n, dtype=bool)
+    reason = degeneracy(obj[finite])
+    if reason:
+        return PnPResult(None, inliers, reason=reason, num_points=int(finite.sum()))
+    idx = np.nonzero(finite)[0]
+    o, i2, wi = np.ascontiguousarray(obj[idx]), np.ascontiguousarray(img[idx]), w[idx]
+    start = _initial_pose(o, i2, K, dist_cv, ransac, reprojection_threshold_px, ransac_iterations, seed)
+    if start is None:
+        return PnPResult(None, inliers, reason="PnP solver found no pose", num_points=len(idx))
+    rvec, tvec, sel, fallback = start
+    if degeneracy(o[sel]):
+        return PnPResult(None, inliers, reason="the RANSAC inliers are degenerate: " + degeneracy(o[sel]), num_points=len(idx))
+    rvec, tvec, J, r, sel = _refine_and_reselect(o, i2, K, dist_cv, wi, rvec, tvec, sel, reprojection_threshold_px)
+    T = _to_T(rvec, tvec)
+    z = (o[sel] @ T[:3, :3].T + T[:3, 3])[:, 2]
+    if not np.all(np.isfinite(T)) or np.any(z <= 0):
+        return PnPResult(None, inliers, reason="the pose puts keypoints behind the camera", num_points=len(idx))
+    inliers[idx[sel]] = True
+    cov, rmse = _covariance(J, r, wi[sel])
+    return PnPResult(T, inliers, rmse, cov, None, len(idx), extras={"ransac_fallback": fallback})
+
+
+def _checked_inputs(object_points, image_points, K, weights, dist):
+    """`(obj (N, 3), img (N, 2), K (3, 3), weights (N,), dist (>= 5,))` as float arrays;
+    `ValueError` naming the argument otherwise."""
     obj, img = _as_points(object_points, 3, "object_points"), _as_points(image_points, 2, "image_points")
     if len(obj) != len(img):
         raise ValueError(f"solve_pnp: object_points has {len(obj)} points but image_points has {len(img)}")
@@ -129,58 +160,48 @@ def solve_pnp(
         raise ValueError(f"solve_pnp: K must be a finite 3x3 matrix, got shape {K.shape}")
     if dist is not None and np.asarray(dist).size not in (4, 5, 8, 12, 14):
         raise ValueError(f"solve_pnp: dist must hold 4, 5, 8, 12 or 14 coefficients, got {np.asarray(dist).size}")
-    n = len(obj)
-    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
-    finite = np.isfinite(obj).all(1) & np.isfinite(img).all(1) & np.isfinite(w) & (w > 0)
-    inliers = np.zeros(n, dtype=bool)
-    reason = degeneracy(obj[finite])
-    if reason:
-        return PnPResult(None, inliers, reason=reason, num_points=int(finite.sum()))
-    K = np.asarray(K, dtype=np.float64)
+    w = np.ones(len(obj)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
     dist_cv = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
-    idx = np.nonzero(finite)[0]
-    o, i2 = np.ascontiguousarray(obj[idx]), np.ascontiguousarray(img[idx])
-    ok = False
-    tried_ransac = False
-    if ransac and len(idx) > MIN_POINTS + 1:
-        tried_ransac = True
+    return obj, img, np.asarray(K, dtype=np.float64), w, dist_cv
+
+
+def _initial_pose(o, i2, K, dist_cv, ransac: bool, thr_px: float, iterations: int, seed: int):
+    """`(rvec, tvec, inliers (N,), ransac_fallback)` from RANSAC SQPnP, or from SQPnP on all points
+    when RANSAC is off, has too few points or finds no consensus; None when both fail."""
+    tried = ransac and len(o) > MIN_POINTS + 1
+    if tried:
         cv2.setRNGSeed(seed)
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            o, i2, K, dist_cv, iterationsCount=ransac_iterations, reprojectionError=reprojection_threshold_px,
-            confidence=0.999, flags=cv2.SOLVEPNP_SQPNP,
-        )
-        sel = np.zeros(len(idx), dtype=bool)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(o, i2, K, dist_cv, iterationsCount=iterations, reprojectionError=thr_px, confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
         if ok and inl is not None and len(inl) >= MIN_POINTS:
+            sel = np.zeros(len(o), dtype=bool)
             sel[inl.reshape(-1)] = True
-        else:
-            ok = False
-    ransac_ok = ok
+            return rvec, tvec, sel, False
+    ok, rvec, tvec = cv2.solvePnP(o, i2, K, dist_cv, flags=cv2.SOLVEPNP_SQPNP)
     if not ok:
-        ok, rvec, tvec = cv2.solvePnP(o, i2, K, dist_cv, flags=cv2.SOLVEPNP_SQPNP)
-        sel = np.ones(len(idx), dtype=bool)
-        if not ok:
-            return PnPResult(None, inliers, reason="PnP solver found no pose", num_points=len(idx))
-    if degeneracy(o[sel]):
-        return PnPResult(None, inliers, reason="the RANSAC inliers are degenerate: " + degeneracy(o[sel]), num_points=len(idx))
-    rvec, tvec, J, r = refine_weighted(o[sel], i2[sel], K, rvec, tvec, w[idx][sel], dist_cv)
-    # re-select inliers with the refined pose, then refine once more
+        return None
+    return rvec, tvec, np.ones(len(o), dtype=bool), tried
+
+
+def _refine_and_reselect(o, i2, K, dist_cv, w, rvec, tvec, sel, thr_px: float):
+    """Weighted LM on the points `sel`, then once more on the points within `thr_px` under the
+    refined pose (if that set differs, holds enough points and is not degenerate). Returns
+    `(rvec, tvec, J, r, sel)` of the last refinement."""
+    rvec, tvec, J, r = refine_weighted(o[sel], i2[sel], K, rvec, tvec, w[sel], dist_cv)
     proj = cv2.projectPoints(o.reshape(-1, 1, 3), rvec, tvec, K, dist_cv)[0].reshape(-1, 2)
-    err = np.linalg.norm(proj - i2, axis=1)
-    sel2 = err < reprojection_threshold_px
+    sel2 = np.linalg.norm(proj - i2, axis=1) < thr_px
     if sel2.sum() >= MIN_POINTS and not degeneracy(o[sel2]) and not np.array_equal(sel2, sel):
         sel = sel2
-        rvec, tvec, J, r = refine_weighted(o[sel], i2[sel], K, rvec, tvec, w[idx][sel], dist_cv)
-    T = _to_T(rvec, tvec)
-    z = (o[sel] @ T[:3, :3].T + T[:3, 3])[:, 2]
-    if not np.all(np.isfinite(T)) or np.any(z <= 0):
-        return PnPResult(None, inliers, reason="the pose puts keypoints behind the camera", num_points=len(idx))
-    inliers[idx[sel]] = True
-    wsel = w[idx][sel]
-    dof = max(1, 2 * int(sel.sum()) - 6)
+        rvec, tvec, J, r = refine_weighted(o[sel], i2[sel], K, rvec, tvec, w[sel], dist_cv)
+    return rvec, tvec, J, r, sel
+
+
+def _covariance(J: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """Pose covariance `(6, 6)` from the LM Jacobian and weighted residuals (None when singular)
+    and the weighted RMS reprojection error (px)."""
+    dof = max(1, 2 * len(w) - 6)
     sigma2 = float(r @ r) / dof
     try:
         cov = sigma2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         cov = None
-    rmse = float(np.sqrt(float(r @ r) / max(wsel.sum(), 1e-9)))
-    return PnPResult(T, inliers, rmse, cov, None, len(idx), extras={"ransac_fallback": tried_ransac and not ransac_ok})
+    return cov, float(np.sqrt(float(r @ r) / max(w.sum(), 1e-9)))
