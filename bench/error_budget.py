@@ -55,7 +55,7 @@ def budget(path: str, model, model_path, cfg: CalibrationConfig, cache) -> dict:
     if cal.T_cam_base is None:
         return row
     T = cal.T_cam_base
-    used = np.array([f["used"] for f in cal.frames], dtype=bool)
+    used = cal.used
     centre = kp3d[used].mean(0)
     c_true = T_true[:3, :3] @ centre + T_true[:3, 3]
     ray = c_true / np.linalg.norm(c_true)

@@ -65,7 +65,7 @@ def score_episode(path: str, model, model_path: str | None, cfg_batch: Calibrati
     row["batch"]["sigma_covers_error"] = bool(np.isfinite(sigma) and row["batch"]["translation_m"] <= sigma)
     row["batch"]["verdict"] = batch.summary.get("verdict", {}).get("label", "-")
     single = calibrate_from_detections(ep, robot, kps.name, list(model.cfg.part_names), det, cfg_single)
-    s_adds = [add_error(np.asarray(f["T_cam_base"]) if f.get("T_cam_base") is not None else None, T_true, p) for f, p in zip(single.frames, dream)]
+    s_adds = [add_error(T, T_true, p) for T, p in zip(single.T_frames, dream)]
     row["single"] = summarize_add(s_adds)
     row["detections_2d"] = detection_errors(robot, kps, ep, det, T_true, cfg_batch.confidence_threshold)
     row["seconds"] = time.perf_counter() - t0

@@ -108,7 +108,7 @@ def test_few_shot_training_and_calibrate_integration(tiny_clip, tmp_path, panda)
     cal = calibrate(ep, panda, net, CalibrationConfig(visibility=f"clip:{tmp_path / 'ad'}"), progress=False)
     clf = load_classifier(None, str(tmp_path / "ad"))
     expect = clf.predict([read_image(ep.image_path(i)) for i in range(len(ep))])
-    got = np.array([[f["visibility"][p]["probability"] for p in parts] for f in cal.frames])
+    got = np.array([[f["visibility"][p]["probability"] for p in parts] for f in cal.frame_records()])  # as written to JSON
     assert np.allclose(got, expect, atol=1e-3)
 
 

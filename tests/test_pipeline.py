@@ -50,12 +50,14 @@ def test_oracle_detections_recover_the_pose(episode_dir, panda, mode):
     assert cal.T_cam_base is not None
     err = episode_errors(cal.T_cam_base, T_true, panda, ep.joints)
     assert err["add_m"] < 0.01 and err["rotation_deg"] < 1.0
-    assert len(cal.frames) == len(ep)
+    records = cal.frame_records()
+    assert len(records) == len(ep) and cal.used.shape == (len(ep), len(panda.keypoint_set("ctrnetx")))
+    assert [r["used"] for r in records] == cal.used.tolist()
     if mode == "batch":
         assert cal.summary["uncertainty"]["std_translation_m"] < 0.02
         assert "bootstrap_std_translation_m" in cal.summary["uncertainty"]
     else:
-        assert all(("T_cam_base" in f) for f in cal.frames)
+        assert all(("T_cam_base" in f) for f in records) and len(cal.T_frames) == len(ep)
 
 
 def test_no_usable_keypoints_gives_a_reason(episode_dir, panda):
@@ -66,7 +68,7 @@ def test_no_usable_keypoints_gives_a_reason(episode_dir, panda):
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig())
     assert cal.T_cam_base is None and "at least 4" in cal.summary["reason"]
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(mode="single"))
-    assert cal.T_cam_base is None and all(f["T_cam_base"] is None and f["reason"] for f in cal.frames)
+    assert cal.T_cam_base is None and all(f["T_cam_base"] is None and f["reason"] for f in cal.frame_records())
 
 
 def test_combine_poses_ignores_an_outlier_frame():

@@ -54,6 +54,5 @@ def test_shipped_model_detects_and_calibrates_a_full_view_episode(tmp_path, pand
     assert err["add_m"] < 0.1, err
     kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
     ref, _ = project_with_depth(T_true, ep.intrinsics.K, kp3d)
-    used = np.array([f["used"] for f in cal.frames])
-    uv = np.array([f["keypoints"] for f in cal.frames])
+    used, uv = cal.used, cal.uv
     assert np.median(np.linalg.norm(uv - ref, axis=-1)[used]) < 10.0

@@ -108,8 +108,8 @@ def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str |
                 t0 = time.perf_counter()
                 cal = calibrate_from_detections(ep, robot, kp_set, list(model.cfg.part_names), det, cfg)
                 timing.setdefault((group, name), []).append((time.perf_counter() - t0) / len(ep))
-                for i, fr in enumerate(cal.frames):
-                    T = cal.T_cam_base if cfg.mode == "batch" else (np.asarray(fr["T_cam_base"]) if fr.get("T_cam_base") is not None else None)
+                for i in range(len(ep)):
+                    T = cal.T_cam_base if cfg.mode == "batch" else cal.T_frames[i]
                     results.setdefault(group, {}).setdefault(name, []).append(add_error(T, T_true, eval_pts[i]))
     table = []
     for group, by_variant in results.items():

@@ -25,7 +25,7 @@ from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model
 from ctrnetx.pipeline.detect import Detections, detect
-from ctrnetx.pipeline.visibility import decide, parse_source
+from ctrnetx.pipeline.visibility import VisibilityDecision, decide, parse_source
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
 
@@ -62,11 +62,44 @@ class CalibrationConfig:
 
 @dataclass
 class Calibration:
-    """The result: `T_cam_base` or None, the per-frame record and the summary written to JSON."""
+    """The result of calibrating an episode of T frames with K keypoints.
+
+    `T_cam_base (4, 4)` or None; `summary` (the JSON's top-level fields); `image_names (T,)`;
+    the detections it rests on (`uv (T, K, 2)` px, `confidence (T, K)`); the visibility decision
+    (`visibility.part_prob (T, P)`, `part_visible (T, P)`, `keypoint_ok (T, K)`: selected); `used
+    (T, K)`: the keypoints the final pose rests on; single mode: `T_frames` (T,) per-frame poses or
+    None with `reasons`. `frame_records()` builds the per-frame JSON when it is written."""
 
     T_cam_base: np.ndarray | None
     summary: dict
-    frames: list[dict]
+    image_names: list[str]
+    uv: np.ndarray
+    confidence: np.ndarray
+    visibility: VisibilityDecision
+    used: np.ndarray
+    T_frames: list[np.ndarray | None] | None = None
+    reasons: list[str | None] | None = None
+
+    def frame_records(self) -> list[dict]:
+        """One JSON record per frame: image, keypoints, confidences, part visibility, which
+        keypoints were selected and used, and (single mode) the frame's pose or the reason for none."""
+        vis = self.visibility
+        records = []
+        for i, name in enumerate(self.image_names):
+            rec = {
+                "image": name,
+                "keypoints": np.round(self.uv[i], 3).tolist(),
+                "confidence": np.round(self.confidence[i], 4).tolist(),
+                "visibility": {p: {"probability": round(float(vis.part_prob[i, j]), 4), "visible": bool(vis.part_visible[i, j])} for j, p in enumerate(vis.part_names)},
+                "selected": vis.keypoint_ok[i].tolist(),
+                "used": self.used[i].tolist(),
+            }
+            if self.T_frames is not None:
+                rec["T_cam_base"] = self.T_frames[i].tolist() if self.T_frames[i] is not None else None
+                if self.T_frames[i] is None:
+                    rec["reason"] = self.reasons[i]
+            records.append(rec)
+        return records
 
 
 def _in_frame(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -362,31 +395,17 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["keypoints_used"] = int(used.sum())
     if cfg.mode == "batch" and T_final is not None:
         summary["verdict"] = verdict(summary, cfg)
-    frames = []
-    for i in range(len(episode)):
-        rec = {
-            "image": episode.image_names[i],
-            "keypoints": np.round(det.uv[i], 3).tolist(),
-            "confidence": np.round(det.confidence[i], 4).tolist(),
-            "visibility": {p: {"probability": round(float(vis.part_prob[i, j]), 4), "visible": bool(vis.part_visible[i, j])} for j, p in enumerate(vis.part_names)},
-            "selected": vis.keypoint_ok[i].tolist(),
-            "used": used[i].tolist(),
-        }
-        if cfg.mode == "single":
-            rec["T_cam_base"] = T_frames[i].tolist() if T_frames[i] is not None else None
-            if T_frames[i] is None:
-                rec["reason"] = reasons[i]
-        frames.append(rec)
     summary["settings"] = asdict(cfg)
     summary["keypoint_set"] = kps.name
     summary["keypoint_names"] = list(kps.names)
-    return Calibration(T_final, summary, frames)
+    single = cfg.mode == "single"
+    return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None)
 
 
 def used_keypoints(cal: Calibration, robot: Robot, keypoint_set: str, joints: np.ndarray, det: Detections) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The keypoints the estimate rests on: 3D in the base frame `(N, 3)`, detections `(N, 2)` px
     and confidences `(N,)`."""
-    used = np.array([f["used"] for f in cal.frames], dtype=bool)  # (T, K)
+    used = cal.used  # (T, K)
     kp3d = robot.keypoints(torch.as_tensor(joints, dtype=torch.float64), keypoint_set).numpy()
     return kp3d[used], det.uv[used], det.confidence[used]
 
@@ -397,7 +416,7 @@ def calibration_json(cal: Calibration, robot: Robot, model_path: str | None) -> 
         "robot": robot.name,
         "model": model_path or "built-in",
         **cal.summary,
-        "frames": cal.frames,
+        "frames": cal.frame_records(),
     }
 
 

@@ -44,13 +44,13 @@ def evaluate(data: str, out: str, modes: list[str], model_path: str | None = Non
         name = os.path.relpath(ep_dir, data) if ep_dir != data else os.path.basename(ep_dir)
         for mode in modes:
             cal = calibrate(ep, robot, model, CalibrationConfig(mode=mode, visibility=visibility, bootstrap=0), progress=False)
-            for i, fr in enumerate(cal.frames):
-                T = cal.T_cam_base if mode == "batch" else (np.asarray(fr["T_cam_base"]) if fr.get("T_cam_base") is not None else None)
+            for i, image in enumerate(cal.image_names):
+                T = cal.T_cam_base if mode == "batch" else cal.T_frames[i]
                 add = add_error(T, T_true, pts[i])
                 pe = pose_errors(T, T_true)
                 rows.append({
-                    "episode": name, "image": fr["image"], "mode": mode, "success": T is not None, "add_m": add,
-                    "rotation_deg": pe["rotation_deg"], "translation_m": pe["translation_m"], "keypoints_used": int(np.sum(fr["used"])),
+                    "episode": name, "image": image, "mode": mode, "success": T is not None, "add_m": add,
+                    "rotation_deg": pe["rotation_deg"], "translation_m": pe["translation_m"], "keypoints_used": int(cal.used[i].sum()),
                     "visible_parts": "+".join(p for p, d in gt["frames"][i]["parts"].items() if d["visible"]) if "frames" in gt else "",
                 })
                 per_mode_add[mode].append(add)

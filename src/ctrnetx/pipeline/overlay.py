@@ -55,11 +55,10 @@ def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int
         img = read_image(episode.image_path(i))
         mask = render_robot_mask(renderer, robot, episode.joints[i], intr, T)
         proj, _ = project_with_depth(T, intr.K, kp3d[i], episode.distortion)
-        fr = cal.frames[i]
-        used = np.asarray(fr["used"], dtype=bool)
-        vis = [p for p, d in fr["visibility"].items() if d["visible"]]
-        label = f"{fr['image']}: {used.sum()}/{len(used)} keypoints used; parts seen: {' '.join(vis) if vis else 'none'}"
-        out = overlay_frame(img, mask, np.asarray(fr["keypoints"]), used, proj, colors, label)
+        used = cal.used[i]
+        vis = [p for j, p in enumerate(cal.visibility.part_names) if cal.visibility.part_visible[i, j]]
+        label = f"{cal.image_names[i]}: {used.sum()}/{len(used)} keypoints used; parts seen: {' '.join(vis) if vis else 'none'}"
+        out = overlay_frame(img, mask, cal.uv[i], used, proj, colors, label)
         if i in pick:
             path = os.path.join(out_dir, "overlays", f"{i:05d}.png")
             write_image(path, out)

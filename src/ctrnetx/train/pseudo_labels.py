@@ -120,7 +120,7 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
             T_label = T_ref
     intr = ep.intrinsics
     diag = float(np.hypot(intr.width, intr.height))
-    used = np.array([f["used"] for f in cal.frames], dtype=bool)
+    used = cal.used
     err_med = cal.summary.get("reprojection_error_px", {}).get("median", np.inf)
     record.update(keypoints_used=int(used.sum()), reprojection_median_px=round(float(err_med), 3))
     if used.sum() < cfg.min_episode_keypoints or err_med > cfg.max_episode_error * diag:
