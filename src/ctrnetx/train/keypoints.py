@@ -27,11 +27,11 @@ from tqdm import tqdm
 from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.augment import AugmentConfig
 from ctrnetx.data.frames import FrameDataset, list_frames
-from ctrnetx.data.io import write_json
 from ctrnetx.errors import InputError
 from ctrnetx.models.keypoint_net import KeypointNet, KeypointNetConfig
 from ctrnetx.models.store import load_model, save_model
 from ctrnetx.robot.spec import load_robot
+from ctrnetx.train.run_folder import RunFolder
 
 
 @dataclass
@@ -161,31 +161,23 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
         input_width=cfg.input_width, input_height=cfg.input_height, sigma_px=cfg.sigma_px,
     )
     codec = HeatmapCodec(net_cfg.stride, cfg.sigma_px)
-    os.makedirs(cfg.out, exist_ok=True)
-    cfg_path = os.path.join(cfg.out, "config.json")
-    ckpt_path = os.path.join(cfg.out, "checkpoint.pt")
-    if os.path.exists(cfg_path):
-        with open(cfg_path) as f:
-            old = json.load(f)
-        mine = _config_dict(cfg)
-        if {k: v for k, v in old.items() if k != "steps"} != {k: v for k, v in mine.items() if k != "steps"}:
-            raise InputError(f"{cfg.out} holds a run with other settings; use a new --out folder or the same options")
-    write_json(cfg_path, _config_dict(cfg))
+    run = RunFolder(cfg.out)
+    run.claim(_config_dict(cfg), may_change=("steps",), what="run")
     model = KeypointNet(net_cfg, pretrained=cfg.pretrained).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, float("inf")
-    if cfg.init and not os.path.exists(ckpt_path):
+    if cfg.init and not run.has_checkpoint():
         copied = init_from_model(model, load_model(cfg.init))
         tqdm.write(f"initialised from {cfg.init}: {copied} of {len(kps)} keypoint heatmaps copied by name, the rest new")
-    if os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+    ck = run.load()
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, best = int(ck["step"]), float(ck["best"])
     train_ds = FrameDataset(train_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), cfg.augment, cfg.seed, cfg.occluded_weight, cfg.occluded_target)
     val_ds = FrameDataset(val_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), None)
     val_loader = torch.utils.data.DataLoader(val_ds, batch_size=16, collate_fn=collate_frames)
-    metrics_path = os.path.join(cfg.out, "metrics.jsonl")
+    metrics_path = run.metrics_path
     bar = tqdm(total=cfg.steps, initial=step, desc="train keypoints", unit="step", disable=not progress)
     last_val: dict = {}
     t0 = time.time()
@@ -213,7 +205,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.4f}", hm=f"{parts['heatmap']:.4f}")
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                _save_checkpoint(ckpt_path, model, opt, step, best)
+                run.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "best": best})
                 save_model(model, os.path.join(cfg.out, "model.safetensors"), {"step": step})
             if step % cfg.val_every == 0 or step == cfg.steps:
                 last_val = validate(model, val_loader, codec)
@@ -224,7 +216,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
                 if score < best:
                     best = score
                     save_model(model, os.path.join(cfg.out, "best.safetensors"), {"step": step, "val": last_val})
-                _save_checkpoint(ckpt_path, model, opt, step, best)
+                run.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "best": best})
                 bar.write(f"step {step}: DARK median {score:.2f} px, PCK@5 {last_val['dark']['pck5']:.3f}, mask IoU {last_val['mask_iou']:.3f}, parts {last_val['part_accuracy']:.3f}")
     bar.close()
     return last_val
@@ -248,12 +240,6 @@ def init_from_model(model: KeypointNet, source: KeypointNet) -> int:
             copied += 1
     model.load_state_dict(own)
     return copied
-
-
-def _save_checkpoint(path: str, model, opt, step: int, best: float) -> None:
-    tmp = path + ".tmp"
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "best": best}, tmp)
-    os.replace(tmp, path)
 
 
 def config_with(cfg: TrainKeypointsConfig, **changes) -> TrainKeypointsConfig:

@@ -59,6 +59,7 @@ from ctrnetx.pipeline.refine import refine_pose
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
 from ctrnetx.train.keypoints import apply_gradients, collate_frames, keypoint_loss
+from ctrnetx.train.run_folder import RunFolder
 
 
 @dataclass
@@ -240,15 +241,9 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
         if ep.robot_ref != model.cfg.robot:
             raise InputError(f"episode {ep.root} is of robot '{ep.robot_ref}', the model is for '{model.cfg.robot}'")
     ks, parts = model.cfg.keypoint_set, list(model.cfg.part_names)
-    os.makedirs(cfg.out, exist_ok=True)
-    cfg_path, ckpt_path = os.path.join(cfg.out, "config.json"), os.path.join(cfg.out, "checkpoint.pt")
+    run = RunFolder(cfg.out)
     mine = _config_dict(cfg)
-    if os.path.exists(cfg_path):
-        with open(cfg_path) as f:
-            old = json.load(f)
-        if {k: v for k, v in old.items() if k not in ("rounds", "steps_per_round")} != {k: v for k, v in mine.items() if k not in ("rounds", "steps_per_round")}:
-            raise InputError(f"{cfg.out} holds a self-training run with other settings; use a new --out folder or the same options")
-    write_json(cfg_path, mine)
+    run.claim(mine, may_change=("rounds", "steps_per_round"), what="self-training run")
     size = network_input_size(model, episodes[0].intrinsics.width, episodes[0].intrinsics.height)
     source = None
     if cfg.source and cfg.source_fraction > 0:
@@ -258,13 +253,13 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
             raise InputError(f"no labelled frames in {cfg.source}; make some with `ctrnetx synth`")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rnd, step = 0, 0
-    if os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+    ck = run.load()
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         rnd, step = int(ck["round"]), int(ck["step"])
     codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
-    metrics_path = os.path.join(cfg.out, "metrics.jsonl")
+    metrics_path = run.metrics_path
     keep_jsonl_records(metrics_path, lambda r: (r["round"], r["step"]) <= (rnd, step))  # steps after the checkpoint are redone
     meta = {"selftrain_episodes": mine["episodes"], "init": cfg.init or "built-in", "method": "labels"}
     n_src = min(cfg.batch_size - 1, int(round(cfg.batch_size * cfg.source_fraction))) if source is not None else 0
@@ -310,9 +305,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
             done = step == cfg.steps_per_round
             if step % cfg.checkpoint_every == 0 or done:
                 r_next, s_next = (rnd + 1, 0) if done else (rnd, step)
-                tmp = ckpt_path + ".tmp"
-                torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "round": r_next, "step": s_next}, tmp)
-                os.replace(tmp, ckpt_path)
+                run.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "round": r_next, "step": s_next})
                 save_model(model, os.path.join(cfg.out, "model.safetensors"), {**meta, "round": r_next, "step": s_next})
         bar.close()
         summary_rounds.append({"round": rnd, "episodes_labelled": len(kept), "frames": len(target)})

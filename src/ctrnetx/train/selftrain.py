@@ -56,6 +56,7 @@ from ctrnetx.pipeline.refine import refine_pose
 from ctrnetx.pipeline.visibility import decide
 from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings, arm_links, render_silhouette, silhouette_loss, tool_zone
 from ctrnetx.robot.spec import load_robot
+from ctrnetx.train.run_folder import RunFolder
 
 
 @dataclass
@@ -275,17 +276,9 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
         with_truth = [ep.root for ep in episodes if os.path.exists(os.path.join(ep.root, "ground_truth.json"))]
         if with_truth:
             raise InputError(f"{with_truth[0]} has ground_truth.json: its masks/ are the true silhouettes, which self-training must not read; use --masks episode-ground-truth to run that oracle experiment on purpose")
-    os.makedirs(cfg.out, exist_ok=True)
-    cfg_path = os.path.join(cfg.out, "config.json")
-    ckpt_path = os.path.join(cfg.out, "checkpoint.pt")
-    mine = {**asdict(cfg), "episodes": [os.path.abspath(p) for p in cfg.episodes]}
-    if os.path.exists(cfg_path):
-        with open(cfg_path) as f:
-            old = json.load(f)
-        if {k: v for k, v in old.items() if k != "steps"} != {k: v for k, v in mine.items() if k != "steps"}:
-            raise InputError(f"{cfg.out} holds a self-training run with other settings; use a new --out folder or the same options")
-    write_json(cfg_path, mine)
-    resuming = os.path.exists(ckpt_path)
+    run = RunFolder(cfg.out)
+    run.claim({**asdict(cfg), "episodes": [os.path.abspath(p) for p in cfg.episodes]}, may_change=("steps",), what="self-training run")
+    resuming = run.has_checkpoint()
     states = _prepare_states(teacher, episodes, robot, progress, refine=cfg.refine_first and not resuming, min_iou=cfg.min_refined_iou, mask_source=cfg.mask_source)
     usable = [i for i, s in enumerate(states) if s is not None]
     if not usable:
@@ -302,7 +295,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
     opt = torch.optim.Adam(params, lr=cfg.lr)
     step = 0
     if resuming:
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        ck = run.load()
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
@@ -312,7 +305,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
         for i, T in ck.get("pseudo_poses", {}).items():  # refinement is not redone on resume
             if states[int(i)] is not None:
                 states[int(i)].T_pseudo = T
-    metrics_path = os.path.join(cfg.out, "metrics.jsonl")
+    metrics_path = run.metrics_path
     keep_jsonl_records(metrics_path, lambda r: r["step"] <= step)  # steps after the checkpoint are redone
     bar = tqdm(total=cfg.steps, initial=step, desc="self-train", unit="step", disable=None if progress else True)
     t0 = time.time()
@@ -341,9 +334,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             poses = {str(i): states[i].T for i in usable}
             pseudo = {str(i): states[i].T_pseudo for i in usable if states[i].T_pseudo is not None}
-            tmp = ckpt_path + ".tmp"
-            torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "poses": poses, "pseudo_poses": pseudo}, tmp)
-            os.replace(tmp, ckpt_path)
+            run.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "poses": poses, "pseudo_poses": pseudo})
             save_model(model, os.path.join(cfg.out, "model.safetensors"), {**meta, "step": step})
     bar.close()
     return {"steps": step, "episodes_used": len(usable), "episodes_skipped": len(states) - len(usable), "last": last, "model": os.path.join(cfg.out, "model.safetensors")}

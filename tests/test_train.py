@@ -1,0 +1,59 @@
+"""Keypoint pre-training: an interrupted run resumes to the same weights as an uninterrupted one,
+and a run folder refuses other settings (`ctrnetx.train.run_folder`)."""
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+from ctrnetx.errors import InputError
+from ctrnetx.train.keypoints import TrainKeypointsConfig, train_keypoints
+from ctrnetx.train.run_folder import RunFolder
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("frames") / "full")
+    generate(SynthJob(out, 24, seed=5, workers=1), config_from_options("full", 96, 64, 5), progress=False)
+    return out
+
+
+def _cfg(data, out, steps):
+    return TrainKeypointsConfig(
+        data=[data], out=str(out), input_width=96, input_height=64, batch_size=4, steps=steps, val_frames=4,
+        val_every=100, checkpoint_every=1, pretrained=False, loader_workers=0, warmup_steps=2,
+    )
+
+
+def test_resumed_training_matches_an_uninterrupted_run(frames, tmp_path):
+    torch.manual_seed(0)
+    train_keypoints(_cfg(frames, tmp_path / "straight", 4), progress=False)
+    torch.manual_seed(0)
+    train_keypoints(_cfg(frames, tmp_path / "resumed", 2), progress=False)
+    torch.manual_seed(123)  # a resumed process starts with another RNG state: the checkpoint's must win
+    train_keypoints(_cfg(frames, tmp_path / "resumed", 4), progress=False)  # more steps: allowed
+    a = load_file(str(tmp_path / "straight" / "model.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    with pytest.raises(InputError, match="other settings"):
+        train_keypoints(TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "resumed", 4).__dict__, "lr": 1e-4}), progress=False)
+
+
+def test_run_folder_keeps_the_rng_state_and_checks_settings(tmp_path):
+    run = RunFolder(str(tmp_path / "run"))
+    run.claim({"a": 1, "steps": 10, "sizes": (3, 4)}, may_change=("steps",))
+    run.claim({"a": 1, "steps": 20, "sizes": (3, 4)}, may_change=("steps",))  # tuples read back as lists: still the same
+    with open(run.config_path) as f:
+        assert json.load(f)["steps"] == 20
+    with pytest.raises(InputError, match="other settings"):
+        run.claim({"a": 2, "steps": 20, "sizes": (3, 4)}, may_change=("steps",))
+    torch.manual_seed(7)
+    run.save({"step": 3})
+    expected = torch.rand(3)
+    torch.manual_seed(99)
+    assert run.load()["step"] == 3
+    assert torch.equal(torch.rand(3), expected)
