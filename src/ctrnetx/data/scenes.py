@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ctrnetx.geometry.intrinsics import Intrinsics
+from ctrnetx.geometry.intrinsics import Intrinsics, project_with_depth
 from ctrnetx.render.randomize import CameraConfig
 from ctrnetx.robot.model import Robot
 
@@ -114,10 +114,7 @@ def _camera_pose(eye: np.ndarray, target: np.ndarray, rng: np.random.Generator, 
 
 
 def _project(T_cam_base: np.ndarray, intr: Intrinsics, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    p = pts @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
-    z = p[:, 2]
-    uv = np.stack([intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy], -1)
-    return uv, z
+    return project_with_depth(T_cam_base, intr.K, pts)
 
 
 def _inside(uv: np.ndarray, z: np.ndarray, intr: Intrinsics, margin: float) -> np.ndarray:

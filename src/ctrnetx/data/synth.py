@@ -22,7 +22,7 @@ from ctrnetx.data.scenes import (
     camera_partial,
     sample_intrinsics,
 )
-from ctrnetx.geometry.intrinsics import Intrinsics, in_image
+from ctrnetx.geometry.intrinsics import Intrinsics, in_image, project_with_depth
 from ctrnetx.render.randomize import (
     Randomization,
     background_image,
@@ -320,12 +320,8 @@ class SampleMaker:
 
     def _keypoint_labels(self, set_name: str, T_base_link: torch.Tensor, scene: Scene, depth: np.ndarray) -> dict:
         kp = self.robot.keypoints(None, set_name, T_base_link=T_base_link)[0].numpy()
-        T = scene.T_cam_base
-        p = kp @ T[:3, :3].T + T[:3, 3]
-        z = p[:, 2]
         intr = scene.intr
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.stack([intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy], -1)
+        uv, z = project_with_depth(scene.T_cam_base, intr.K, kp)
         in_frame = in_image(uv, intr.width, intr.height, z, min_depth=1e-3)
         occluded = np.zeros(len(kp), dtype=bool)
         for i in np.nonzero(in_frame)[0]:

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from ctrnetx.data.episode import load_episode
 from ctrnetx.data.io import read_mask
+from ctrnetx.geometry.intrinsics import project_with_depth
 from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 from ctrnetx.eval.episode_eval import load_ground_truth
 from ctrnetx.eval.metrics import add_error, summarize_add
@@ -60,8 +61,7 @@ def make_sets(cache: str, episodes: int, frames: int, width: int = 320, height: 
 def _oracle(ep, gt, robot, kp_set, noise_px, rng) -> Detections:
     T = np.asarray(gt["T_cam_base"])
     pts = robot.keypoints(torch.as_tensor(ep.joints), kp_set).numpy()
-    c = pts @ T[:3, :3].T + T[:3, 3]
-    uv = np.stack([ep.intrinsics.fx * c[..., 0] / c[..., 2] + ep.intrinsics.cx, ep.intrinsics.fy * c[..., 1] / c[..., 2] + ep.intrinsics.cy], -1)
+    uv, z = project_with_depth(T, ep.intrinsics.K, pts, ep.distortion)
     if kp_set in gt["frames"][0]["keypoints"]:
         vis = np.array([[i and not o for i, o in zip(fr["keypoints"][kp_set]["in_frame"], fr["keypoints"][kp_set]["occluded"])] for fr in gt["frames"]])
     else:  # a set the episode was not labelled with: in frame and on the robot mask (2 px)
@@ -70,7 +70,7 @@ def _oracle(ep, gt, robot, kp_set, noise_px, rng) -> Detections:
         for t in range(len(ep)):
             mask = read_mask(os.path.join(ep.root, "masks", f"{t:05d}.png")) > 0
             for k, (u, v) in enumerate(np.round(uv[t]).astype(int)):
-                if c[t, k, 2] > 0 and 0 <= u < w and 0 <= v < h:
+                if z[t, k] > 0 and 0 <= u < w and 0 <= v < h:
                     vis[t, k] = mask[max(0, v - 2) : v + 3, max(0, u - 2) : u + 3].any()
     return Detections(uv + rng.normal(0, noise_px, uv.shape), np.where(vis, 1.0, 0.0), np.ones((len(ep), len(robot.part_names))), np.zeros((len(ep), 1, 1)))
 
