@@ -124,8 +124,10 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     used = cal.used
     err_med = cal.summary.get("reprojection_error_px", {}).get("median", np.inf)
     record.update(keypoints_used=int(used.sum()), reprojection_median_px=round(float(err_med), 3))
-    if used.sum() < cfg.min_episode_keypoints or err_med > cfg.max_episode_error * diag:
-        return None, {**record, "skipped": "too few keypoints agree with one pose"}
+    if used.sum() < cfg.min_episode_keypoints:
+        return None, {**record, "skipped": f"the pose rests on {int(used.sum())} keypoints, fewer than {cfg.min_episode_keypoints}"}
+    if err_med > cfg.max_episode_error * diag:
+        return None, {**record, "skipped": f"median reprojection error {err_med:.1f} px, above {cfg.max_episode_error * diag:.1f} px ({100 * cfg.max_episode_error:g} % of the diagonal)"}
     kp3d = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), keypoint_set).numpy()
     proj, z = project_with_depth(T_label, intr.K, kp3d, ep.distortion)
     dist = np.linalg.norm(proj - det.uv, axis=-1)
@@ -281,7 +283,11 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
             write_json(os.path.join(cfg.out, f"labels_{rnd}.json"), records)
         kept = [(ep, lab) for ep, lab in zip(episodes, labels) if lab is not None]
         if not kept:
-            raise InputError("no episode gave pseudo-labels: the starting model finds too few keypoints that agree with one pose; self-train on episodes where more of the robot is in view")
+            records_path = os.path.join(cfg.out, f"labels_{rnd}.json")
+            with open(records_path) as f:
+                skipped = [r for r in json.load(f) if "skipped" in r]
+            example = f" (for example {skipped[0]['episode']}: {skipped[0]['skipped']})" if skipped else ""
+            raise InputError(f"no episode gave pseudo-labels{example}: the starting model's keypoints do not agree well enough with one pose; self-train on episodes where more of the robot is in view (details: {records_path})")
         target = PseudoLabelDataset([e for e, _ in kept], [lab for _, lab in kept], size, cfg.augment, cfg.seed + rnd)
         model.train()
         bar = tqdm(total=cfg.steps_per_round, initial=step, desc=f"round {rnd + 1}/{cfg.rounds}: train", unit="step", disable=None if progress else True)
