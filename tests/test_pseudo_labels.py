@@ -160,3 +160,13 @@ def test_synthetic_frames_mix_into_batches_and_the_fraction_is_checked(episode_d
         selftrain_labels(dataclasses.replace(cfg, out=str(tmp_path / "run2"), source_fraction=1.0), [ep], progress=False)
     with pytest.raises(InputError, match="no labelled frames|not a synthetic dataset"):
         selftrain_labels(dataclasses.replace(cfg, out=str(tmp_path / "run3"), source=[str(tmp_path)]), [ep], progress=False)
+
+
+def test_masks_grow_frame_by_frame_for_long_episodes():
+    from ctrnetx.train.pseudo_labels import grow_masks
+
+    masks = np.zeros((300, 20, 30), dtype=bool)  # more frames than OpenCV has channels
+    masks[7, 10, 15] = True
+    grown = grow_masks(masks)
+    assert grown.shape == masks.shape and grown.dtype == bool
+    assert grown[7, 8:13, 13:18].all() and grown[7].sum() == 25 and grown.sum() == 25  # a 5x5 square, in its own frame only

@@ -136,7 +136,7 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     detected = used & inside & (dist < cfg.label_radius * diag)
     far_out = (z > 0) & ((proj[..., 0] < -m) | (proj[..., 0] > intr.width + m) | (proj[..., 1] < -m) | (proj[..., 1] > intr.height + m))
     h, w = det.mask_prob.shape[1:]
-    grown = cv2.dilate((det.mask_prob > 0.5).astype(np.uint8).transpose(1, 2, 0), np.ones((5, 5), np.uint8)).reshape(h, w, -1).transpose(2, 0, 1)
+    grown = grow_masks(det.mask_prob > 0.5)
     at_mask = np.round(rescale_pixels(np.nan_to_num(proj), w / intr.width, h / intr.height))
     mu = np.clip(at_mask[..., 0], 0, w - 1).astype(int)
     mv = np.clip(at_mask[..., 1], 0, h - 1).astype(int)
@@ -151,6 +151,13 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     counts = {"detected": int(detected.sum()), "filled": int(filled.sum()), "out_of_frame": int(out.sum()), "none": int((weight == 0).sum())}
     labels = EpisodeLabels(uv.astype(np.float32), weight, ~out, det.mask_prob.astype(np.float32), det.part_prob.astype(np.float32), counts)
     return labels, {**record, **counts}
+
+
+def grow_masks(masks: np.ndarray, size: int = 5) -> np.ndarray:
+    """Boolean masks `(T, h, w)` dilated by a `size` x `size` square, frame by frame (OpenCV takes at
+    most 128 channels, so an episode's frames cannot go as channels of one image)."""
+    kernel = np.ones((size, size), np.uint8)
+    return np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in masks]) if len(masks) else np.zeros_like(masks, dtype=bool)
 
 
 class PseudoLabelDataset(torch.utils.data.Dataset):
