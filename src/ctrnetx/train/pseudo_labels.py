@@ -294,7 +294,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
             with open(records_path) as f:
                 skipped = [r for r in json.load(f) if "skipped" in r]
             example = f" (for example {skipped[0]['episode']}: {skipped[0]['skipped']})" if skipped else ""
-            raise InputError(f"no episode gave pseudo-labels{example}: the starting model's keypoints do not agree well enough with one pose; self-train on episodes where more of the robot is in view (details: {records_path})")
+            raise InputError(f"no episode gave pseudo-labels{example}: the starting model's keypoints do not agree well enough with one pose; self-train on episodes where more of the robot is in view, or allow a larger error with --max-episode-error (details: {records_path})")
         target = PseudoLabelDataset([e for e, _ in kept], [lab for _, lab in kept], size, cfg.augment, cfg.seed + rnd)
         model.train()
         bar = tqdm(total=cfg.steps_per_round, initial=step, desc=f"round {rnd + 1}/{cfg.rounds}: train", unit="step", disable=None if progress else True)
