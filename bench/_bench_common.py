@@ -17,6 +17,19 @@ from ctrnetx.pipeline.calibrate import CalibrationConfig, run_detection
 from ctrnetx.pipeline.detect import Detections
 
 
+def episode_parser(doc: str):
+    """The arguments every episode benchmark takes: episode folders (`dirs`), `--model`, `--cache`
+    (described by the first paragraph of `doc`). Sets 2 CPU threads."""
+    import argparse
+
+    torch.set_num_threads(2)
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("dirs", nargs="+", help="episode folders with ground_truth.json, or folders of them")
+    ap.add_argument("--model", default=None, help="keypoint model (default: the built-in one)")
+    ap.add_argument("--cache", default=None, help="folder for cached detections")
+    return ap
+
+
 def episode_name(path: str) -> str:
     """`dataset/episode` for episodes inside a dataset folder, else the folder's name."""
     parts = os.path.normpath(os.path.abspath(path)).split(os.sep)

@@ -11,7 +11,6 @@ defaults is marked.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -22,7 +21,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _bench_common import cached_detections  # noqa: E402
+from _bench_common import cached_detections, episode_parser  # noqa: E402
 
 from ctrnetx.data.episode import find_episodes, load_episode, robot_ref_of  # noqa: E402
 from ctrnetx.eval.metrics import add_error, summarize_add  # noqa: E402
@@ -35,12 +34,7 @@ RADII = (0.02, 0.04, 0.06)  # fraction of the image diagonal
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("dirs", nargs="+")
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--cache", default=None)
-    args = ap.parse_args()
-    torch.set_num_threads(2)
+    args = episode_parser(__doc__).parse_args()
     episodes = [e for d in args.dirs for e in find_episodes(d)]
     model = load_model(args.model)
     base = resolve_config(CalibrationConfig(bootstrap=0), model)

@@ -13,7 +13,6 @@ episode) and the spread around it. Ground truth is used only to score and to pic
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from dataclasses import replace
@@ -23,7 +22,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _bench_common import cached_detections, detection_errors, episode_name, reference_projections  # noqa: E402
+from _bench_common import cached_detections, detection_errors, episode_name, episode_parser, reference_projections  # noqa: E402
 
 from ctrnetx.data.episode import load_episode, robot_ref_of  # noqa: E402
 from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
@@ -96,12 +95,7 @@ def budget(path: str, model, model_path, cfg: CalibrationConfig, cache) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("dirs", nargs="+")
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--cache", default=None)
-    args = ap.parse_args()
-    torch.set_num_threads(2)
+    args = episode_parser(__doc__).parse_args()
     model = load_model(args.model).eval()
     cfg = resolve_config(CalibrationConfig(bootstrap=0), model)
     paths = [p for d in args.dirs for p in find_episodes(d) if os.path.exists(os.path.join(p, "ground_truth.json"))]
