@@ -20,10 +20,12 @@ import json
 import os
 
 import numpy as np
+import torch
 from scipy.spatial.transform import Rotation
 
 from ctrnetx.data.io import write_json
 from ctrnetx.errors import InputError
+from ctrnetx.geometry.se3 import inverse
 
 DATASET_EXTRINSICS = "dataset_extrinsics.json"
 
@@ -47,11 +49,8 @@ def T_cam_base_to_droid(T_cam_base: np.ndarray) -> list[float]:
 
 
 def invert(T: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid transform `(4, 4)`."""
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
+    """Inverse of a rigid transform `(4, 4)` as a numpy array (`geometry.se3.inverse`)."""
+    return inverse(torch.as_tensor(np.asarray(T, dtype=np.float64))).numpy()
 
 
 def check_pose(T, what: str) -> np.ndarray:

@@ -89,16 +89,17 @@ def decide(diff_t: float, diff_r: float, sigma_t: float, sigma_r: float, ours: E
         return "agree", f"{diff}, within {1000 * tol_t:.0f} mm / {tol_r:.1f} deg (our uncertainty)"
     d_kp = ours.keypoints_agree - theirs.keypoints_agree
     d_iou = ours.mask_iou - theirs.mask_iou
-    better = [n for n, d, m in (("keypoints", d_kp, cfg.margin_keypoints), ("silhouette", d_iou, cfg.margin_iou)) if np.isfinite(d) and d > m]
-    worse = [n for n, d, m in (("keypoints", d_kp, cfg.margin_keypoints), ("silhouette", d_iou, cfg.margin_iou)) if np.isfinite(d) and d < -m]
-    cues = f"keypoints agreeing {100 * theirs.keypoints_agree:.0f} % (dataset) vs {100 * ours.keypoints_agree:.0f} % (ours), mask IoU {theirs.mask_iou:.2f} vs {ours.mask_iou:.2f}"
+    cues = [(d, m) for d, m in ((d_kp, cfg.margin_keypoints), (d_iou, cfg.margin_iou)) if np.isfinite(d)]
+    better = any(d > m for d, m in cues)
+    worse = any(d < -m for d, m in cues)
+    evidence = f"keypoints agreeing {100 * theirs.keypoints_agree:.0f} % (dataset) vs {100 * ours.keypoints_agree:.0f} % (ours), mask IoU {theirs.mask_iou:.2f} vs {ours.mask_iou:.2f}"
     if better and not worse:
         if our_label == "doubtful":
-            return "undecided", f"{diff}; ours fits the images better ({cues}) but our calibration is doubtful"
-        return "dataset suspect", f"{diff}, beyond our uncertainty; ours fits the images better ({cues})"
+            return "undecided", f"{diff}; ours fits the images better ({evidence}) but our calibration is doubtful"
+        return "dataset suspect", f"{diff}, beyond our uncertainty; ours fits the images better ({evidence})"
     if worse and not better:
-        return "ours suspect", f"{diff}; the dataset's pose fits the images better ({cues})"
-    return "undecided", f"{diff}; the images do not tell which is right ({cues})"
+        return "ours suspect", f"{diff}; the dataset's pose fits the images better ({evidence})"
+    return "undecided", f"{diff}; the images do not tell which is right ({evidence})"
 
 
 def audit_task(task: EpisodeTask, cfg: CalibrationConfig, audit_cfg: AuditConfig, model_path: str | None, results: str | None, key: str, out: str, threads: int | None = None) -> dict:
@@ -107,13 +108,17 @@ def audit_task(task: EpisodeTask, cfg: CalibrationConfig, audit_cfg: AuditConfig
     try:
         return _audit_episode(task, cfg, audit_cfg, model_path, results, key, out)
     except InputError as e:
-        return {"episode": task.rel, "verdict": "error", "reason": str(e)}
+        return _error_row(task, str(e))
+
+
+def _error_row(task: EpisodeTask, reason: str) -> dict:
+    return {"episode": task.rel, "verdict": "error", "reason": reason}
 
 
 def _audit_episode(task, cfg, audit_cfg, model_path, results, key, out) -> dict:
     theirs = read_dataset_extrinsics(task.episode_dir)
     if theirs is None:
-        return {"episode": task.rel, "verdict": "error", "reason": "no dataset_extrinsics.json in the episode"}
+        return _error_row(task, "no dataset_extrinsics.json in the episode")
     robot = cached_robot(robot_ref_of(task.episode_dir))
     episode = load_episode(task.episode_dir, robot.joint_names)
     model = cached_model(model_path, robot.name)
@@ -200,9 +205,8 @@ def audit(root: str, out: str, cfg: CalibrationConfig | None = None, audit_cfg: 
     os.makedirs(out, exist_ok=True)
     key = run_key(cfg, model_path)
     rows = {}
-    fail = lambda t, message: {"episode": t.rel, "verdict": "error", "reason": message}  # noqa: E731
     args = (cfg, audit_cfg, model_path, results, key, os.path.abspath(out), threads)
-    for t, row in map_tasks(audit_task, tasks, args, engine, address, workers, threads or 1, on_error=fail, desc="audit", progress=progress):
+    for t, row in map_tasks(audit_task, tasks, args, engine, address, workers, threads or 1, on_error=_error_row, desc="audit", progress=progress):
         rows[t.rel] = row
     ordered = [rows[t.rel] for t in tasks]
     csv_path = os.path.join(out, "audit.csv")
