@@ -167,3 +167,41 @@ def test_missing_scikit_image_is_an_error_not_a_silent_change(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_skimage)
     with pytest.raises(InputError, match="scikit-image"):
         builtin_photos()
+
+
+def test_supersampled_render_matches_the_plain_one_with_soft_outlines(panda):
+    import cv2
+
+    from ctrnetx.render.synthetic import RenderSettings, composite
+
+    intr = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
+    T = np.array([[0, -1, 0, 0], [0, 0, -1, 0.5], [1, 0, 0, 2.0], [0, 0, 0, 1.0]])
+    q = np.array([0, -0.785, 0, -2.356, 0, 1.571, 0.785])
+    outs = {}
+    for f in (1, 3):
+        r = SyntheticRenderer(panda, panda.urdf.source_path, RenderSettings(supersample=f))
+        try:
+            r.set_joints(q)
+            outs[f] = r.render(intr, T)
+        finally:
+            r.close()
+    plain, fine = outs[1], outs[3]
+    assert plain.coverage is None and fine.rgb.shape == plain.rgb.shape and fine.seg.shape == plain.seg.shape
+    hard = (plain.seg >= 0).astype(np.float32)
+    cov = fine.coverage
+    # the same robot, in the same place: area within 2 %, centroid within a fifth of a pixel
+    assert abs(cov.sum() / hard.sum() - 1) < 0.02
+    vv, uu = np.mgrid[0:240, 0:320]
+    for grid in (uu, vv):
+        assert abs((grid * cov).sum() / cov.sum() - (grid * hard).sum() / hard.sum()) < 0.2
+    # fractional coverage only on the outline of the plain silhouette
+    soft = (cov > 0.05) & (cov < 0.95)
+    assert soft.sum() > 100
+    edge = cv2.dilate(hard.astype(np.uint8), np.ones((3, 3), np.uint8)) != cv2.erode(hard.astype(np.uint8), np.ones((3, 3), np.uint8))
+    assert edge[soft].mean() > 0.97
+    # blending: the background where nothing was hit, the robot's colour where it covers the pixel
+    bg = np.full((240, 320, 3), 37, np.uint8)
+    out = composite(fine, bg)
+    assert (out.rgb[cov == 0] == 37).all()
+    assert (out.rgb[cov == 1] == fine.rgb[cov == 1]).all()
+    assert np.isinf(fine.depth[cov == 0]).all() and np.isfinite(fine.depth[fine.seg >= 0]).all()

@@ -33,11 +33,11 @@ from ctrnetx.render.randomize import (
 )
 from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings
 from ctrnetx.render.synthetic import (
-    BACKGROUND,
     Light,
     Rendered,
     RenderSettings,
     SyntheticRenderer,
+    composite,
 )
 from ctrnetx.render.table import Table, draw_table, shadow_on_table
 from ctrnetx.robot.model import Robot
@@ -274,7 +274,7 @@ class SampleMaker:
                 self.renderer.attach_tool_part(prop, T_flange @ T_fp, self.robot.flange_link, rgba)
         total_px = self._part_areas(scene)
         out = self.renderer.render(scene.intr, scene.T_cam_base, scene.light)
-        out = Rendered(np.where((out.seg == BACKGROUND)[..., None], scene.background, out.rgb), out.seg, out.depth)
+        out = composite(out, scene.background)
         if scene.table is not None:
             out = self._draw_table(scene, T_base_link, out)
         rgb = degrade_image(out.rgb, rng, cfg.randomization.image)

@@ -49,15 +49,53 @@ class RenderSettings:
     max_faces_per_mesh: int = 1000  # 0 renders the full meshes
     coarse_max_faces: int = 100  # mesh budget of the robot's shadow drawn on a table
     cache_dir: str | None = None
+    supersample: int = 1  # render at this many times the resolution and average down (anti-aliasing)
 
 
 @dataclass
 class Rendered:
-    """One rendered view. `rgb (H, W, 3)` uint8, `seg (H, W)` int16 (see module doc), `depth (H, W)` m."""
+    """One rendered view. `rgb (H, W, 3)` uint8, `seg (H, W)` int16 (see module doc), `depth (H, W)` m.
+
+    `coverage (H, W)` float32 in [0, 1], when rendered with supersampling: the share of each
+    pixel covered by something rendered (fractional on outlines); `rgb` is then the colour of
+    what covers it, to be blended over a background with `composite`.
+    """
 
     rgb: np.ndarray
     seg: np.ndarray
     depth: np.ndarray
+    coverage: np.ndarray | None = None
+
+
+def composite(frame: Rendered, background: np.ndarray) -> Rendered:
+    """`frame` over `background (H, W, 3)` uint8: by coverage where known, else where `seg` is set."""
+    if frame.coverage is None:
+        rgb = np.where((frame.seg == BACKGROUND)[..., None], background, frame.rgb)
+    else:
+        a = frame.coverage[..., None]
+        rgb = np.clip(frame.rgb * a + background * (1.0 - a) + 0.5, 0, 255).astype(np.uint8)
+    return Rendered(rgb, frame.seg, frame.depth)
+
+
+def _downsample(big: Rendered, factor: int, raw_hit: np.ndarray) -> Rendered:
+    """Average a render made at `factor` times the resolution down to the output size.
+
+    Colour: the mean over each pixel's `factor x factor` samples of what was hit; coverage: the
+    share of samples that hit something; segmentation: the sample next to the pixel centre
+    (a quarter pixel off for even factors); depth: the nearest sample (occlusion tests stay
+    conservative).
+    """
+    H, W = big.seg.shape[0] // factor, big.seg.shape[1] // factor
+    hit = raw_hit.astype(np.float32)
+    blocks = (H, factor, W, factor)
+    coverage = hit.reshape(blocks).mean(axis=(1, 3))
+    rgb = None
+    if big.rgb is not None:
+        colour_sum = (big.rgb.astype(np.float32) * hit[..., None]).reshape(H, factor, W, factor, 3).sum(axis=(1, 3))
+        rgb = np.clip(colour_sum / np.maximum(hit.reshape(blocks).sum(axis=(1, 3)), 1.0)[..., None] + 0.5, 0, 255).astype(np.uint8)
+    seg = np.ascontiguousarray(big.seg[factor // 2 :: factor, factor // 2 :: factor])
+    depth = big.depth.reshape(blocks).min(axis=(1, 3))
+    return Rendered(rgb, seg, depth, coverage)
 
 
 @contextlib.contextmanager
@@ -214,8 +252,18 @@ class SyntheticRenderer:
             pb.resetJointState(self.body, self._joint_index[j.name], v, physicsClientId=self.client)
 
     def render(self, intr: Intrinsics, T_cam_base: np.ndarray, light: Light | None = None, rgb: bool = True) -> Rendered:
-        """Render the current scene through `intr` from `T_cam_base` (4x4, m)."""
+        """Render the current scene through `intr` from `T_cam_base` (4x4, m); with
+        `settings.supersample > 1` at that many times the resolution, averaged down (`coverage` set)."""
         light = light or Light()
+        f = int(self.settings.supersample)
+        if f > 1:
+            big = Intrinsics(intr.fx * f, intr.fy * f, (intr.cx + 0.5) * f - 0.5, (intr.cy + 0.5) * f - 0.5, intr.width * f, intr.height * f)
+            out, raw_seg = self._render_once(big, T_cam_base, light, rgb)
+            return _downsample(out, f, raw_seg >= 0)
+        return self._render_once(intr, T_cam_base, light, rgb)[0]
+
+    def _render_once(self, intr: Intrinsics, T_cam_base: np.ndarray, light: Light, rgb: bool) -> tuple[Rendered, np.ndarray]:
+        """One TinyRenderer pass; also returns pybullet's raw segmentation `(H, W)` (< 0: nothing hit)."""
         s = self.settings
         view = to_pybullet(gl_view(T_cam_base))
         proj = to_pybullet(gl_projection(intr, s.near_m, s.far_m, TINY_RENDERER_OFFSET_PX))
@@ -248,7 +296,7 @@ class SyntheticRenderer:
         depth = depth_from_buffer(np.asarray(out[3], dtype=np.float64).reshape(intr.height, intr.width), s.near_m, s.far_m)
         depth[raw_seg < 0] = np.inf
         image = np.asarray(out[2], dtype=np.uint8).reshape(intr.height, intr.width, 4)[..., :3] if rgb else None
-        return Rendered(image, seg, depth)
+        return Rendered(image, seg, depth), raw_seg
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
