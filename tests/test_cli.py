@@ -194,7 +194,7 @@ def test_demo_runs_end_to_end_with_the_shipped_model(tmp_path):
 
 def test_calibrate_refine_records_the_refinement(good_episode, tmp_path):
     out = tmp_path / "o"
-    r = run_cli("calibrate", good_episode, "--out", str(out), "--refine", "--refine-steps", "5")
+    r = run_cli("calibrate", good_episode, "--out", str(out), "--refine", "--refine-steps", "5", "--no-outline")
     assert r.returncode == 0, r.stderr
     assert "refinement: soft IoU" in r.stdout
     with open(out / "calibration.json") as f:

@@ -95,7 +95,7 @@ def test_keypoint_shrink_undoes_a_detector_that_pulls_keypoints_inwards(episode_
     det.uv = _projections(ep, T_true, shrunk)
     errs = {}
     for s in (0.5, 1.0):
-        cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, keypoint_shrink=s))
+        cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, keypoint_shrink=s, outline=False))
         errs[s] = episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["translation_m"]
         assert cal.summary["keypoint_shrink"] == s
     assert errs[0.5] < 1e-4
@@ -111,7 +111,7 @@ def test_keypoint_bootstrap_sees_a_bias_shared_by_each_keypoint_type(episode_dir
     det, T_true = _oracle(ep, gt, panda, 0.3, 0.0)
     rng = np.random.default_rng(3)
     det.uv = det.uv + rng.normal(0, 4.0, (1, det.uv.shape[1], 2))  # (1, K, 2): same offset in every frame
-    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=40))
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=40, outline=False))
     u = cal.summary["uncertainty"]
     err = episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["translation_m"]
     assert u["keypoint_bootstrap_std_translation_m"] > 3 * u["std_translation_m"]
@@ -123,10 +123,10 @@ def test_verdict_separates_consistent_from_self_contradicting_evidence(episode_d
     ep = load_episode(episode_dir, panda.joint_names)
     gt = load_ground_truth(episode_dir)
     det, _ = _oracle(ep, gt, panda, 0.3, 0.0)
-    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30))
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30, outline=False))
     assert cal.summary["verdict"]["label"] == "good", cal.summary["verdict"]
     rng = np.random.default_rng(5)
     det.uv = det.uv + rng.normal(0, 25.0, (1, det.uv.shape[1], 2))  # large per-type biases
-    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30, reprojection_threshold=0.5))
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30, reprojection_threshold=0.5, outline=False))
     assert cal.summary["verdict"]["label"] in ("usable", "doubtful"), cal.summary["verdict"]
     assert cal.summary["verdict"]["reasons"]

@@ -47,7 +47,7 @@ def test_labels_keep_inliers_fill_in_missed_keypoints_and_teach_no_peak_outside(
     det, T, kp3d = _true_detections(ep, panda, rng)
     # the detections of keypoints 3 and 7 are 60 px off in every frame (the teacher missed them)
     det.uv[:, [3, 7]] += 60.0
-    cfg = PseudoLabelConfig(episodes=[], out="unused", fill_weight=0.3)
+    cfg = PseudoLabelConfig(episodes=[], out="unused", fill_weight=0.3, outline=False)  # the pose from the keypoints alone
     lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg)
     assert lab is not None and "skipped" not in rec
     uv_true, z = project_with_depth(T, ep.intrinsics.K, kp3d)

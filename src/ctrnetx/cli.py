@@ -96,11 +96,12 @@ def calibrate_cmd(
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
     refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks (about 30 s per episode on 2 cores)."),
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
+    outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP (about 10 s on 2 cores)."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
-    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps)
+    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline)
     res = calibrate_episode(str(episode), str(out), str(model) if model else None, cfg, overlays=overlays, video=video)
     _print_calibration(res)
     if res.get("replaced_earlier_files"):
@@ -124,12 +125,20 @@ def _print_calibration(res: dict) -> None:
         f"frames used {res['frames_used']}/{res['frames_total']}, keypoints used {res['keypoints_used']}, "
         f"reprojection error {rep.get('mean', float('nan')):.2f} px (mean)"
     )
+    if "outline" in res:
+        o = res["outline"]
+        if o["kept"]:
+            typer.echo(f"outline: {100 * o['edge_share_before']:.0f} % -> {100 * o['edge_share_after']:.0f} % of the rendered outline on image edges in {o['frames']} configurations; "
+                       f"moved the keypoint estimate by {o['moved_translation_m'] * 1000:.1f} mm / {o['moved_rotation_deg']:.2f} deg ({o['seconds']:.1f} s)")
+        else:
+            typer.echo(f"outline: not used (the outline matched image edges no better than the keypoint estimate: {100 * o['edge_share_after']:.0f} % vs {100 * o['edge_share_before']:.0f} %)")
     if "refine" in res:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")
     if "sigma_translation_m" in unc:
+        source = "outline fit, frame and link bootstraps" if unc.get("sigma_source") == "outline" else "frame and keypoint bootstraps, keypoint shrink"
         typer.echo(f"uncertainty (1 sigma): translation {unc['sigma_translation_m'] * 1000:.1f} mm, rotation {unc['sigma_rotation_deg']:.2f} deg "
-                   f"(frame and keypoint bootstraps, keypoint shrink; pixel noise alone: {unc['std_translation_m'] * 1000:.1f} mm)")
+                   f"({source}; keypoint pixel noise alone: {unc['std_translation_m'] * 1000:.1f} mm)")
     if "verdict" in res:
         typer.echo(f"verdict: {res['verdict']['label']} ({'; '.join(res['verdict']['reasons'])})")
 
@@ -147,12 +156,13 @@ def calibrate_all_cmd(
     address: Optional[str] = typer.Option(None, help="ray: join this cluster (e.g. auto or ray://HEAD:10001); without it a local Ray is started."),
     workers: Optional[int] = typer.Option(None, help="ray without --address: CPUs of the local Ray (default: all)."),
     threads: Optional[int] = typer.Option(None, help="CPU threads per episode (default: all locally, 1 per Ray task)."),
+    outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP."),
 ) -> None:
     """Calibrate every episode under a folder; resumable, bad episodes are recorded, not fatal."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig
     from ctrnetx.pipeline.many import calibrate_all
 
-    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility), str(model) if model else None, overlays, engine=engine, address=address, workers=workers, threads=threads)
+    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility, outline=outline), str(model) if model else None, overlays, engine=engine, address=address, workers=workers, threads=threads)
     if r["skipped"]:
         typer.echo(f"{r['skipped']} episode(s) already calibrated with these settings and this model: kept")
     if r["redone"]:

@@ -45,6 +45,11 @@ class CalibrationConfig:
     bootstrap: int = 30
     batch_size: int = 8
     refine: bool = False  # render-and-compare refinement against the predicted masks (slow)
+    # batch mode: align the robot's rendered outline with image edges after the keypoint PnP
+    # (`pipeline.outline`); the tool's outline is left out unless outline_ignore_tool is false
+    outline: bool = True
+    outline_rounds: int = 15
+    outline_ignore_tool: bool = True
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -279,8 +284,15 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     if share < cfg.verdict_min_frame_share:
         label = "doubtful"
         reasons.append(f"only {summary['frames_used']} of {summary['frames_total']} frames have keypoints the estimate agrees with")
+    outline = summary.get("outline")
+    if outline and outline["kept"] and outline["edge_share_after"] < outline["min_edge_share"]:
+        label = "doubtful"
+        reasons.append(f"only {100 * outline['edge_share_after']:.0f} % of the robot's rendered outline lies on image edges (doubtful below {100 * outline['min_edge_share']:.0f} %)")
     if not reasons:
-        reasons.append(f"1-sigma {1000 * t:.0f} mm / {r:.1f} deg from {summary['keypoints_used']} keypoints in {summary['frames_used']} frames")
+        evidence = f"{summary['keypoints_used']} keypoints in {summary['frames_used']} frames"
+        if unc.get("sigma_source") == "outline":
+            evidence += f" and the robot's outline in {outline['frames']} joint configurations"
+        reasons.append(f"1-sigma {1000 * t:.0f} mm / {r:.1f} deg from {evidence}")
     return {"label": label, "reasons": reasons}
 
 
@@ -368,6 +380,8 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 q = torch.as_tensor(episode.joints, dtype=torch.float64)
                 shrink_points = tuple(robot.keypoints(q, kps.name, shrink=shrink + d * cfg.keypoint_shrink_std).numpy() for d in (-1, 1))
             summary["uncertainty"] = uncertainty(result, T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap, shrink_points)
+            if cfg.outline:
+                T_final = _outline_step(episode, robot, T_final, summary, cfg)
         else:
             summary["reason"] = result.reason
     else:
@@ -400,6 +414,25 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["keypoint_names"] = list(kps.names)
     single = cfg.mode == "single"
     return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None)
+
+
+def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig) -> np.ndarray:
+    """Refine the keypoint estimate on the robot's outline (`pipeline.outline`); records what it did
+    in `summary["outline"]` (with the keypoint estimate) and returns the pose to report."""
+    from ctrnetx.pipeline.outline import OutlineConfig, align_outline
+
+    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap)
+    T, record = align_outline(episode, robot, T_keypoints, ocfg)
+    dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
+    dr = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ T_keypoints[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    summary["outline"] = {**record, "min_edge_share": ocfg.min_edge_share, "moved_translation_m": dt, "moved_rotation_deg": dr, "T_cam_base_keypoints": T_keypoints.tolist()}
+    unc = summary["uncertainty"]
+    if record["kept"] and "sigma_translation_m" in record:
+        # the reported 1-sigma is the outline's; the keypoint estimate's stays next to it
+        unc["keypoint_sigma_translation_m"], unc["keypoint_sigma_rotation_deg"] = unc["sigma_translation_m"], unc["sigma_rotation_deg"]
+        unc["sigma_translation_m"], unc["sigma_rotation_deg"] = record["sigma_translation_m"], record["sigma_rotation_deg"]
+        unc["sigma_source"] = "outline"
+    return T
 
 
 def used_keypoints(cal: Calibration, robot: Robot, keypoint_set: str, joints: np.ndarray, det: Detections) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -79,6 +79,7 @@ class PseudoLabelConfig:
     out_of_frame_margin: float = 0.03  # ... by more than this fraction of the diagonal
     max_episode_error: float = 0.02  # episodes whose median reprojection error exceeds this fraction of the diagonal give no labels
     min_episode_keypoints: int = 20  # ... and those whose pose rests on fewer keypoints
+    outline: bool = True  # label under the episode pose refined on the robot's outline (`pipeline.outline`)
     refine_rounds: int = 0  # in the first N rounds, each episode's pose is refined against the teacher's masks before labelling; ~30 s per episode, no better on validation episodes (README)
     min_labels_per_frame: float = 4.0  # ... and those where fewer detections per frame agree with the pose (a wrong pose that fits a few keypoints)
     heatmap_weight: float = 100.0
@@ -109,7 +110,7 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     """Pseudo-labels from the teacher's detections `det` and the batch pose they give (see the
     module doc); with `refine`, that pose is first refined against the teacher's masks and kept
     when the silhouettes agree better. Returns `(None, record)` when the episode gives no labels."""
-    cal = calibrate_from_detections(ep, robot, keypoint_set, part_names, det, CalibrationConfig(bootstrap=0, reselect=True))
+    cal = calibrate_from_detections(ep, robot, keypoint_set, part_names, det, CalibrationConfig(bootstrap=0, reselect=True, outline=cfg.outline))
     record: dict = {"episode": ep.root}
     if cal.T_cam_base is None:
         return None, {**record, "skipped": cal.summary.get("reason", "no pose")}

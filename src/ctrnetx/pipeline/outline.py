@@ -1,0 +1,298 @@
+"""Outline alignment: refine `T_cam_base` so that the robot's rendered outline lies on image edges.
+
+The keypoint detector's errors on real frames are biased per keypoint, so pooling more frames
+cannot average them away. The robot's outline is evidence of another kind: where the robot meets
+the background the image has an edge, whatever the detector thinks. Starting from the keypoint
+estimate, each round renders the robot (its URDF meshes, posed by FK) in every distinct joint
+configuration of the episode, samples points along the outer outline, and looks along each
+outline normal for the strongest image edge within a search radius that shrinks from round to
+round. The pose is then re-solved on the distances, along the normals, between the projected
+outline points and those edges (robust soft-L1 loss: edges of the background, of a foreign tool
+or of occluders are outvoted). Only the normal direction is constrained (a point sliding along
+an edge costs nothing), so the solve needs outlines of several orientations: an episode provides
+them.
+
+Everything is geometry and image gradients: nothing here was learnt, so it does not inherit the
+detector's sim-to-real gap. Pixel quantities are given at 320 px image width and scaled with the
+image.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from ctrnetx.data.episode import Episode
+from ctrnetx.data.io import read_image
+from ctrnetx.errors import InputError
+from ctrnetx.geometry.intrinsics import Intrinsics, project_with_depth
+from ctrnetx.robot.model import Robot
+
+REFERENCE_WIDTH_PX = 320  # the image width the pixel settings below are given at
+OUTLINE_INSET_PX = 0.5  # how far inside the robot's boundary the centre of an outline pixel lies
+
+
+@dataclass
+class OutlineConfig:
+    rounds: int = 15
+    search_start_px: float = 20.0  # edge search radius along the normal in the first round
+    search_end_px: float = 3.0  # ... and in the last
+    sample_step_px: float = 3.0  # spacing of the outline samples
+    loss_scale_px: float = 1.5  # soft-L1 scale of the point-to-edge distance
+    min_edge: float = 4.0  # weakest accepted edge: grey-level change per pixel along the normal
+    image_blur_px: float = 1.0  # Gaussian blur before the image gradient
+    max_frames: int = 40  # distinct joint configurations used, spread over the episode
+    ignore_tool: bool = True  # no samples on the tool's outline: real robots carry other tools
+    mesh_faces: int = 2000  # face budget per link mesh of the render
+    bootstrap: int = 30  # cluster-bootstrap samples of the final solve for the uncertainty
+    # 1-sigma = this factor x the bootstrap spread (frames and links in quadrature): the bootstrap
+    # keeps the matches fixed, so it sees noise but not wrong matches or mesh-vs-robot differences.
+    # 5 covers the true translation error in 64 % of the 16 tuning episodes (seeds 6001 / 6002;
+    # the ratio error / spread there has median 4.7)
+    sigma_scale: float = 5.0
+    min_edge_share: float = 0.5  # below this share of the outline on edges the result is doubtful
+
+
+def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
+    """Frames grouped by joint configuration `joints (T, J)` (rad): a group holds frames whose
+    joints all lie within `tol_rad` of the group's first frame. Groups in order of first frame."""
+    groups: list[list[int]] = []
+    firsts: list[np.ndarray] = []
+    for i, q in enumerate(np.asarray(joints, dtype=np.float64)):
+        for g, q0 in zip(groups, firsts):
+            if np.abs(q - q0).max() < tol_rad:
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+            firsts.append(q)
+    return groups
+
+
+def representative_frames(joints: np.ndarray, max_frames: int) -> list[int]:
+    """One frame per distinct configuration (the middle one of its group), at most `max_frames`
+    of them, spread evenly over the episode."""
+    reps = [g[len(g) // 2] for g in distinct_configurations(joints)]
+    if len(reps) > max_frames:
+        reps = [reps[int(k)] for k in np.linspace(0, len(reps) - 1, max_frames).round()]
+    return reps
+
+
+def image_gradient(rgb: np.ndarray, blur_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Grey-level gradient `(gx, gy)`, each `(H, W)` float32 in grey levels per pixel."""
+    grey = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    if blur_px > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), blur_px)
+    return cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+
+
+def outline_samples(seg: np.ndarray, depth: np.ndarray, intr: Intrinsics, T_cam_base: np.ndarray, step_px: float, skip_links: set[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the robot's outer outline in a rendered view.
+
+    `seg (H, W)` link indices (< 0: not robot) and `depth (H, W)` m of a render at `T_cam_base`.
+    Returns base-frame points `(N, 3)` m (back-projected from the outline pixels), the outward
+    image normals `(N, 2)` (unit) there and the link index `(N,)` of each. Outline pixels next to the image border, and pixels of
+    `skip_links`, are left out.
+    """
+    mask = (seg >= 0).astype(np.uint8)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    step = max(1, int(round(step_px)))
+    pts = [c[::step, 0, :] for c in contours if len(c) >= 4 * step]
+    if not pts:
+        return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, int)
+    p = np.concatenate(pts)
+    u, v = p[:, 0], p[:, 1]
+    soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 2.0)
+    gy, gx = np.gradient(soft)
+    n = -np.stack([gx[v, u], gy[v, u]], 1)
+    norm = np.linalg.norm(n, axis=1)
+    h, w = seg.shape
+    keep = (norm > 1e-4) & np.isfinite(depth[v, u]) & (u > 2) & (v > 2) & (u < w - 3) & (v < h - 3)
+    if skip_links:
+        keep &= ~np.isin(seg[v, u], sorted(skip_links))
+    u, v, n, z = u[keep], v[keep], n[keep] / norm[keep, None], depth[v[keep], u[keep]]
+    cam = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], 1)
+    return (cam - T_cam_base[:3, 3]) @ T_cam_base[:3, :3], n, seg[v, u].astype(int)
+
+
+def nearest_edges(gradient: tuple[np.ndarray, np.ndarray], uv: np.ndarray, normals: np.ndarray, radius_px: float, min_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each point `uv (N, 2)`, the strongest edge along its normal `(N, 2)` within
+    `radius_px`: the signed offset `(N,)` px along the normal and whether an edge at least
+    `min_edge` strong was found `(N,)`. Edge strength is the gradient across the normal,
+    tapered by a Gaussian of width `radius_px` so that of two equal edges the nearer wins; the
+    offset is refined between the 0.5 px samples by a parabola through the peak."""
+    s = np.arange(-radius_px, radius_px + 1e-9, 0.5, dtype=np.float32)
+    line = uv[:, None, :].astype(np.float32) + s[None, :, None] * normals[:, None, :].astype(np.float32)
+    mx = cv2.remap(gradient[0], line[..., 0], line[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    my = cv2.remap(gradient[1], line[..., 0], line[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    strength = np.abs(mx * normals[:, None, 0] + my * normals[:, None, 1])
+    rows = np.arange(len(uv))
+    best = np.argmax(strength * np.exp(-0.5 * (s / radius_px) ** 2)[None], axis=1)
+    found = strength[rows, best] >= min_edge
+    # sub-sample position of the peak: a parabola through the strongest sample and its neighbours
+    inner = np.clip(best, 1, len(s) - 2)
+    a, b, c = strength[rows, inner - 1], strength[rows, inner], strength[rows, inner + 1]
+    curvature = a - 2 * b + c
+    shift = np.where((best == inner) & (curvature < -1e-6), 0.5 * (a - c) / np.where(curvature < -1e-6, curvature, -1.0), 0.0)
+    return s[best].astype(np.float64) + 0.5 * np.clip(shift, -0.5, 0.5), found
+
+
+def _apply(x: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """A small camera-frame correction `x = (rotation vector, translation m)` applied to `T`."""
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    out = np.eye(4)
+    out[:3, :3] = R @ T[:3, :3]
+    out[:3, 3] = R @ T[:3, 3] + x[3:]
+    return out
+
+
+@dataclass
+class _Matches:
+    """One round's correspondences: outline points `(N, 3)` base frame, normals `(N, 2)`, edge
+    targets `(N, 2)` px, the frame `(N,)` (position in the frame list) and the link `(N,)` each
+    comes from."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    targets: np.ndarray
+    frame: np.ndarray
+    link: np.ndarray
+
+
+def _solve(T: np.ndarray, m: _Matches, K: np.ndarray, scale_px: float, weights: np.ndarray | None = None) -> np.ndarray:
+    """The pose, from `T`, that minimises the robust normal distances of `m` (weighted per point)."""
+    sw = np.ones(len(m.points)) if weights is None else np.sqrt(weights)
+
+    def residual(x):
+        uv, _ = project_with_depth(_apply(x, T), K, m.points)
+        return sw * ((uv - m.targets) * m.normals).sum(1)
+
+    return _apply(least_squares(residual, np.zeros(6), loss="soft_l1", f_scale=scale_px, x_scale=np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])).x, T)
+
+
+class OutlineAligner:
+    """Renders the robot and matches its outline with image edges; one per robot (owns a renderer)."""
+
+    def __init__(self, robot: Robot, cfg: OutlineConfig | None = None):
+        if robot.urdf.source_path is None:
+            raise InputError(f"outline alignment renders the robot's meshes; robot '{robot.name}' has no URDF file (turn it off with outline: false)")
+        from ctrnetx.render.synthetic import RenderSettings, SyntheticRenderer
+
+        self.robot = robot
+        self.cfg = cfg or OutlineConfig()
+        self.renderer = SyntheticRenderer(robot, robot.urdf.source_path, RenderSettings(max_faces_per_mesh=self.cfg.mesh_faces), num_props=0)
+        self.skip = {robot.link_index(ln) for ln in robot.tool_links} if self.cfg.ignore_tool else set()
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def _matches(self, T: np.ndarray, joints: np.ndarray, gradients: list, intr: Intrinsics, radius_px: float, step_px: float, min_edge: float) -> tuple[_Matches, int]:
+        """Outline samples of every frame at `T` and their edges; also the number of samples."""
+        pts, nrm, tgt, frm, lnk = [], [], [], [], []
+        total = 0
+        for k, (q, grad) in enumerate(zip(joints, gradients)):
+            self.renderer.set_joints(q)
+            view = self.renderer.render(intr, T, rgb=False)
+            X, n, link = outline_samples(view.seg, view.depth, intr, T, step_px, self.skip)
+            if not len(X):
+                continue
+            total += len(X)
+            uv, _ = project_with_depth(T, intr.K, X)
+            offset, found = nearest_edges(grad, uv, n, radius_px, min_edge)
+            pts.append(X[found])
+            nrm.append(n[found])
+            # outline pixels are the robot's outermost pixels: their centres lie half a pixel
+            # inside the boundary the image edge marks
+            tgt.append(uv[found] + (offset[found, None] - OUTLINE_INSET_PX) * n[found])
+            frm.append(np.full(int(found.sum()), k))
+            lnk.append(link[found])
+        if not pts:
+            return _Matches(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int)), 0
+        return _Matches(*(np.concatenate(a) for a in (pts, nrm, tgt, frm, lnk))), total
+
+    def edge_share(self, T: np.ndarray, joints: np.ndarray, gradients: list, intr: Intrinsics, within_px: float) -> float:
+        """Share of the outline samples at `T` that have an edge within `within_px` along the normal."""
+        s = intr.width / REFERENCE_WIDTH_PX
+        m, total = self._matches(T, joints, gradients, intr, within_px, self.cfg.sample_step_px * s, self.cfg.min_edge)
+        return len(m.points) / total if total else 0.0
+
+    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics) -> tuple[np.ndarray, dict]:
+        """Refine `T0 (4, 4)` on frames `images` (RGB `(H, W, 3)`, pinhole: undistorted) with
+        joints `(F, J)`. Returns the pose and a record: frames, outline samples and how many found
+        an edge, the share of samples on an edge before / after, the frame-bootstrap 1-sigma,
+        whether the result was kept (the share must not drop), seconds."""
+        t0 = time.perf_counter()
+        c = self.cfg
+        s = intr.width / REFERENCE_WIDTH_PX
+        grads = [image_gradient(img, c.image_blur_px * s) for img in images]
+        final_px = c.search_end_px * s
+        before = self.edge_share(T0, joints, grads, intr, final_px)
+        T = T0.copy()
+        m = None
+        for k in range(c.rounds):
+            radius = (c.search_start_px + (c.search_end_px - c.search_start_px) * k / max(1, c.rounds - 1)) * s
+            m, total = self._matches(T, joints, grads, intr, radius, c.sample_step_px * s, c.min_edge)
+            if len(m.points) < 12:
+                break
+            T = _solve(T, m, intr.K, c.loss_scale_px * s)
+        after = self.edge_share(T, joints, grads, intr, final_px)
+        record = {"frames": len(images), "edge_share_before": round(before, 4), "edge_share_after": round(after, 4), "points": int(len(m.points)) if m is not None else 0}
+        kept = m is not None and len(m.points) >= 12 and after >= before
+        record["kept"] = bool(kept)
+        if kept:
+            record.update(self._bootstrap(T, m, intr.K, c.loss_scale_px * s))
+            for unit in ("translation_m", "rotation_deg"):
+                spread = [record[k] for k in (f"frame_bootstrap_std_{unit}", f"link_bootstrap_std_{unit}") if k in record]
+                if spread:
+                    record[f"sigma_{unit}"] = float(c.sigma_scale * np.sqrt(np.sum(np.square(spread))))
+        record["seconds"] = round(time.perf_counter() - t0, 2)
+        return (T if kept else T0), record
+
+    def _bootstrap(self, T: np.ndarray, m: _Matches, K: np.ndarray, scale_px: float) -> dict:
+        """Spread (translation m, rotation deg) of the last solve when its correspondences are
+        resampled in clusters: by frame, and by link (errors a link's outline shares over the
+        episode, e.g. its mesh differing from the real part, move all its samples together)."""
+        out = {}
+        for name, member in (("frame", m.frame), ("link", m.link)):
+            ids, member = np.unique(member, return_inverse=True)
+            if self.cfg.bootstrap <= 0 or len(ids) < 3:
+                continue
+            rng = np.random.default_rng(0)
+            ts, rs = [], []
+            for _ in range(self.cfg.bootstrap):
+                counts = np.bincount(rng.integers(0, len(ids), len(ids)), minlength=len(ids))
+                Tb = _solve(T, m, K, scale_px, counts[member].astype(np.float64) + 1e-9)
+                ts.append(Tb[:3, 3])
+                rs.append(Rotation.from_matrix(Tb[:3, :3] @ T[:3, :3].T).as_rotvec())
+            out[f"{name}_bootstrap_std_translation_m"] = float(np.sqrt(np.trace(np.cov(np.array(ts).T))))
+            out[f"{name}_bootstrap_std_rotation_deg"] = float(np.degrees(np.sqrt(np.trace(np.cov(np.array(rs).T)))))
+        return out
+
+
+def episode_frames(episode: Episode, frames: list[int]) -> list[np.ndarray]:
+    """The RGB images of `frames`, undistorted when the episode has lens distortion."""
+    images = []
+    dist = episode.distortion
+    for i in frames:
+        img = read_image(episode.image_path(i))
+        if dist is not None and np.any(dist != 0):
+            img = cv2.undistort(img, episode.intrinsics.K, dist)
+        images.append(img)
+    return images
+
+
+def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineConfig | None = None) -> tuple[np.ndarray, dict]:
+    """Refine the episode pose `T0 (4, 4)` on its distinct configurations (see module doc)."""
+    cfg = cfg or OutlineConfig()
+    frames = representative_frames(episode.joints, cfg.max_frames)
+    aligner = OutlineAligner(robot, cfg)
+    try:
+        T, record = aligner.align(T0, episode.joints[frames], episode_frames(episode, frames), episode.intrinsics)
+    finally:
+        aligner.close()
+    return T, record

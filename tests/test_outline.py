@@ -1,0 +1,92 @@
+"""Outline alignment (`pipeline.outline`) on rendered episodes: it pulls a wrong pose onto the
+robot's image edges, leaves a pose alone when the image has no edges, and its parts do what
+their docstrings say."""
+
+import os
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from ctrnetx.data.episode import load_episode
+from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+from ctrnetx.eval.episode_eval import episode_errors, load_ground_truth
+from ctrnetx.pipeline.outline import (
+    OutlineAligner,
+    OutlineConfig,
+    align_outline,
+    distinct_configurations,
+    episode_frames,
+    nearest_edges,
+    representative_frames,
+)
+
+
+@pytest.fixture(scope="module")
+def episode_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("outline"))
+    cfg = config_from_options("episode", 320, 240, 10)
+    cfg.p_episode_partial = 0.0  # a full view: every link's outline in the image
+    generate(SynthJob(out, 1, seed=21, workers=1), cfg, progress=False)
+    return os.path.join(out, "episodes", "episode_00000")
+
+
+def _moved(T, deg, metres, seed=0):
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    out = T.copy()
+    out[:3, :3] = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix() @ T[:3, :3]
+    direction = rng.normal(size=3)
+    out[:3, 3] = T[:3, 3] + metres * direction / np.linalg.norm(direction)
+    return out
+
+
+def test_a_wrong_pose_is_pulled_onto_the_robot_edges(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = _moved(T_true, 2.0, 0.04)
+    before = episode_errors(T0, T_true, panda, ep.joints)
+    T, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=10))
+    after = episode_errors(T, T_true, panda, ep.joints)
+    assert record["kept"] and record["edge_share_after"] > record["edge_share_before"]
+    assert after["add_m"] < 0.2 * before["add_m"] and after["add_m"] < 0.008, (before, after)
+    assert 0 < record["sigma_translation_m"] < 0.05 and "link_bootstrap_std_translation_m" in record
+
+
+def test_an_image_without_edges_leaves_the_pose_alone(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = _moved(T_true, 2.0, 0.04)
+    frames = representative_frames(ep.joints, 40)
+    flat = [np.full_like(img, 128) for img in episode_frames(ep, frames)]
+    aligner = OutlineAligner(panda, OutlineConfig())
+    try:
+        T, record = aligner.align(T0, ep.joints[frames], flat, ep.intrinsics)
+    finally:
+        aligner.close()
+    assert not record["kept"] and np.array_equal(T, T0)
+
+
+def test_strongest_edge_along_the_normal_is_found_at_its_offset():
+    img = np.zeros((40, 80), np.float32)
+    img[:, 50:] = 200.0  # a vertical step between columns 49 and 50
+    gx = np.zeros_like(img)
+    gx[:, 1:-1] = (img[:, 2:] - img[:, :-2]) / 2
+    grad = (gx, np.zeros_like(img))
+    uv = np.array([[44.0, 20.0], [56.0, 10.0], [20.0, 20.0]])
+    normals = np.array([[1.0, 0.0], [-1.0, 0.0], [1.0, 0.0]])
+    offset, found = nearest_edges(grad, uv, normals, 8.0, 4.0)
+    assert found[:2].all() and not found[2]  # the third point has no edge within 8 px
+    assert abs(uv[0, 0] + offset[0] - 49.5) <= 0.5 and abs(uv[1, 0] - offset[1] - 49.5) <= 0.5
+
+
+def test_frames_are_grouped_by_configuration():
+    q = np.zeros((7, 3))
+    q[1, 2] = 5e-4  # within the 1e-3 rad tolerance of frame 0
+    q[3:5] = 0.5
+    q[5] = [0.5, 0.5, 0.502]  # 2e-3 rad from frames 3-4: a configuration of its own
+    q[6, 0] = 1.0
+    groups = distinct_configurations(q)
+    assert groups == [[0, 1, 2], [3, 4], [5], [6]]
+    assert representative_frames(q, 40) == [1, 4, 5, 6]
+    assert representative_frames(q, 2) == [1, 6]
