@@ -132,6 +132,26 @@ def test_other_settings_in_same_folder_are_refused(partial_set):
         generate(SynthJob(out, 12, seed=4, workers=1), config_from_options("partial", 160, 120, 5), progress=False)
 
 
+def test_a_set_made_before_a_setting_existed_resumes_and_other_values_are_refused(tmp_path):
+    import json
+
+    from ctrnetx.errors import InputError
+
+    out = str(tmp_path / "old")
+    cfg = config_from_options("full", 96, 72, 5)
+    generate(SynthJob(out, 2, seed=3, workers=1), cfg, progress=False)
+    with open(os.path.join(out, "dataset.json")) as f:
+        manifest = json.load(f)
+    del manifest["config"]["render"]["supersample"]  # as written before the setting was added
+    with open(os.path.join(out, "dataset.json"), "w") as f:
+        json.dump(manifest, f)
+    generate(SynthJob(out, 3, seed=3, workers=1), cfg, progress=False)  # its default: the same data
+    assert os.path.exists(frame_paths(out, 2)[0])
+    cfg.render.supersample = 2
+    with pytest.raises(InputError, match="other settings"):
+        generate(SynthJob(out, 4, seed=3, workers=1), cfg, progress=False)
+
+
 def test_episode_is_a_canonical_episode(tmp_path, panda):
     from ctrnetx.data.episode import load_episode
 

@@ -63,6 +63,18 @@ def frame_paths(out: str, index: int) -> tuple[str, str, str]:
     return stem + ".jpg", stem + "_seg.png", stem + ".json"
 
 
+def _with_defaults(stored: dict, defaults: dict) -> dict:
+    """`stored` settings with the fields it lacks (added to the engine later, whose defaults keep
+    the behaviour it was made with) taken from `defaults`, recursively."""
+    out = dict(stored)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(value, dict) and isinstance(out[key], dict):
+            out[key] = _with_defaults(out[key], value)
+    return out
+
+
 def _manifest(job: SynthJob, cfg: SynthConfig, robot: Robot) -> dict:
     return {
         "format": FORMAT,
@@ -191,6 +203,8 @@ def generate(job: SynthJob, cfg: SynthConfig, progress: bool = True) -> dict:
     if os.path.exists(mpath):
         with open(mpath) as f:
             old = json.load(f)
+        if isinstance(old.get("config"), dict):  # settings added since it was made: their defaults
+            old["config"] = _with_defaults(old["config"], json.loads(json.dumps(asdict(SynthConfig()))))
         same = {k: v for k, v in old.items() if k != "num"} == {k: v for k, v in json.loads(json.dumps(manifest)).items() if k != "num"}
         if not same:
             raise InputError(f"{job.out} already holds a dataset made with other settings; choose a new output folder")

@@ -43,8 +43,9 @@ from ctrnetx.robot.spec import load_robot
 VARIANTS = {
     "ctrnet-style": dict(decoder="soft_argmax", mode="single", visibility="none", reselect=False),
     "ctrnetx-single": dict(decoder="dark", mode="single", visibility="builtin", reselect=False),
-    "ctrnetx-batch": dict(decoder="dark", mode="batch", visibility="builtin", reselect=False),
-    "ctrnetx-batch+reselect": dict(decoder="dark", mode="batch", visibility="builtin", reselect=True),
+    "ctrnetx-batch": dict(decoder="dark", mode="batch", visibility="builtin", reselect=False, outline=False),
+    "ctrnetx-batch+reselect": dict(decoder="dark", mode="batch", visibility="builtin", reselect=True, outline=False),
+    "ctrnetx-batch+reselect+outline": dict(decoder="dark", mode="batch", visibility="builtin", reselect=True, outline=True),
 }
 
 
@@ -103,7 +104,7 @@ def run_bench(cache: str, episodes: int = 6, frames: int = 30, model_path: str |
                 dets[dec] = run_detection(model, ep, CalibrationConfig(decoder=dec), progress=False)
                 timing.setdefault((group, f"detect-{dec}"), []).append((time.perf_counter() - t0) / len(ep))
             runs = {name: (dets[v["decoder"]], resolve_config(CalibrationConfig(bootstrap=0, **v), model)) for name, v in VARIANTS.items()}
-            runs["oracle"] = (_oracle(ep, gt, robot, kp_set, 1.5, rng), CalibrationConfig(mode="batch", visibility="none", bootstrap=0, confidence_threshold=0.5, keypoint_shrink=1.0))
+            runs["oracle"] = (_oracle(ep, gt, robot, kp_set, 1.5, rng), CalibrationConfig(mode="batch", visibility="none", bootstrap=0, confidence_threshold=0.5, keypoint_shrink=1.0, outline=False))
             for name, (det, cfg) in runs.items():
                 t0 = time.perf_counter()
                 cal = calibrate_from_detections(ep, robot, kp_set, list(model.cfg.part_names), det, cfg)
