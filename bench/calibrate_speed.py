@@ -1,5 +1,6 @@
 """End-to-end calibration speed: single-frame latency, frames per second, and the time to calibrate
-a 300-frame episode at 320x240 (detection + visibility + batch PnP, without overlays).
+a 300-frame episode at 320x240 (detection + visibility + batch PnP + outline alignment, without
+overlays), and the same without the outline alignment.
 
     python bench/calibrate_speed.py [--model M] [--frames 300]
 """
@@ -43,11 +44,13 @@ def main() -> None:
             lat.append(time.perf_counter() - t0)
         lat.sort()
         print(f"single-frame latency (read, detect, visibility, PnP): median {1000 * lat[len(lat) // 2]:.1f} ms")
-        t0 = time.perf_counter()
-        cal = calibrate(ep, robot, model, CalibrationConfig(mode="batch", bootstrap=30), progress=False)
-        dt = time.perf_counter() - t0
-        print(f"{len(ep)}-frame episode at 320x240, batch mode: {dt:.1f} s ({len(ep) / dt:.1f} frames/s end to end), "
-              f"{cal.summary['keypoints_used']} keypoints used")
+        for outline in (True, False):
+            t0 = time.perf_counter()
+            cal = calibrate(ep, robot, model, CalibrationConfig(mode="batch", bootstrap=30, outline=outline), progress=False)
+            dt = time.perf_counter() - t0
+            extra = f", outline alignment {cal.summary['outline']['seconds']:.1f} s on {cal.summary['outline']['frames']} configurations" if outline else ""
+            print(f"{len(ep)}-frame episode at 320x240, batch mode{'' if outline else ' without the outline'}: {dt:.1f} s ({len(ep) / dt:.1f} frames/s end to end), "
+                  f"{cal.summary['keypoints_used']} keypoints used{extra}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
