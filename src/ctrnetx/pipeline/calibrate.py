@@ -236,9 +236,13 @@ def _shrink_sensitivity(T, kp3d_lo, kp3d_hi, uv, conf, used, K, dist) -> tuple[f
     rvec0 = cv2.Rodrigues(T[:3, :3])[0].reshape(3)
     sols = [refine_weighted(p[used], uv[used], K, rvec0, T[:3, 3], conf[used], dist, iterations=10) for p in (kp3d_lo, kp3d_hi)]
     (r1, t1, _, _), (r2, t2, _, _) = sols
-    R1, R2 = cv2.Rodrigues(r1)[0], cv2.Rodrigues(r2)[0]
-    angle = np.degrees(np.arccos(np.clip((np.trace(R1.T @ R2) - 1) / 2, -1.0, 1.0)))
-    return float(0.5 * np.linalg.norm(t1 - t2)), float(0.5 * angle)
+    angle = _angle_deg(cv2.Rodrigues(r1)[0], cv2.Rodrigues(r2)[0])
+    return float(0.5 * np.linalg.norm(t1 - t2)), 0.5 * angle
+
+
+def _angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Geodesic angle between two rotation matrices `(3, 3)`, in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1) / 2, -1.0, 1.0))))
 
 
 def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: int, shrink_points: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
@@ -424,7 +428,7 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap)
     T, record = align_outline(episode, robot, T_keypoints, ocfg)
     dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
-    dr = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ T_keypoints[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    dr = _angle_deg(T[:3, :3], T_keypoints[:3, :3])
     summary["outline"] = {**record, "min_edge_share": ocfg.min_edge_share, "moved_translation_m": dt, "moved_rotation_deg": dr, "T_cam_base_keypoints": T_keypoints.tolist()}
     unc = summary["uncertainty"]
     if record["kept"] and "sigma_translation_m" in record:

@@ -180,7 +180,7 @@ class OutlineAligner:
 
     def __init__(self, robot: Robot, cfg: OutlineConfig | None = None):
         if robot.urdf.source_path is None:
-            raise InputError(f"outline alignment renders the robot's meshes; robot '{robot.name}' has no URDF file (turn it off with outline: false)")
+            raise InputError(f"outline alignment renders the robot's meshes; robot '{robot.name}' has no URDF file (calibrate with --no-outline)")
         from ctrnetx.render.synthetic import RenderSettings, SyntheticRenderer
 
         self.robot = robot
@@ -236,7 +236,7 @@ class OutlineAligner:
         m = None
         for k in range(c.rounds):
             radius = (c.search_start_px + (c.search_end_px - c.search_start_px) * k / max(1, c.rounds - 1)) * s
-            m, total = self._matches(T, joints, grads, intr, radius, c.sample_step_px * s, c.min_edge)
+            m, _ = self._matches(T, joints, grads, intr, radius, c.sample_step_px * s, c.min_edge)
             if len(m.points) < 12:
                 break
             T = _solve(T, m, intr.K, c.loss_scale_px * s)
