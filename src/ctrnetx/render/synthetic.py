@@ -77,7 +77,7 @@ def composite(frame: Rendered, background: np.ndarray) -> Rendered:
     return Rendered(rgb, frame.seg, frame.depth)
 
 
-def _downsample(big: Rendered, factor: int, raw_hit: np.ndarray) -> Rendered:
+def _downsample(big: Rendered, factor: int) -> Rendered:
     """Average a render made at `factor` times the resolution down to the output size.
 
     Colour: the mean over each pixel's `factor x factor` samples of what was hit; coverage: the
@@ -86,7 +86,7 @@ def _downsample(big: Rendered, factor: int, raw_hit: np.ndarray) -> Rendered:
     conservative).
     """
     H, W = big.seg.shape[0] // factor, big.seg.shape[1] // factor
-    hit = raw_hit.astype(np.float32)
+    hit = np.isfinite(big.depth).astype(np.float32)  # depth is infinite where nothing was hit
     blocks = (H, factor, W, factor)
     coverage = hit.reshape(blocks).mean(axis=(1, 3))
     rgb = None
@@ -257,13 +257,11 @@ class SyntheticRenderer:
         light = light or Light()
         f = int(self.settings.supersample)
         if f > 1:
-            big = Intrinsics(intr.fx * f, intr.fy * f, (intr.cx + 0.5) * f - 0.5, (intr.cy + 0.5) * f - 0.5, intr.width * f, intr.height * f)
-            out, raw_seg = self._render_once(big, T_cam_base, light, rgb)
-            return _downsample(out, f, raw_seg >= 0)
-        return self._render_once(intr, T_cam_base, light, rgb)[0]
+            return _downsample(self._render_once(intr.resized(intr.width * f, intr.height * f), T_cam_base, light, rgb), f)
+        return self._render_once(intr, T_cam_base, light, rgb)
 
-    def _render_once(self, intr: Intrinsics, T_cam_base: np.ndarray, light: Light, rgb: bool) -> tuple[Rendered, np.ndarray]:
-        """One TinyRenderer pass; also returns pybullet's raw segmentation `(H, W)` (< 0: nothing hit)."""
+    def _render_once(self, intr: Intrinsics, T_cam_base: np.ndarray, light: Light, rgb: bool) -> Rendered:
+        """One TinyRenderer pass."""
         s = self.settings
         view = to_pybullet(gl_view(T_cam_base))
         proj = to_pybullet(gl_projection(intr, s.near_m, s.far_m, TINY_RENDERER_OFFSET_PX))
@@ -296,7 +294,7 @@ class SyntheticRenderer:
         depth = depth_from_buffer(np.asarray(out[3], dtype=np.float64).reshape(intr.height, intr.width), s.near_m, s.far_m)
         depth[raw_seg < 0] = np.inf
         image = np.asarray(out[2], dtype=np.uint8).reshape(intr.height, intr.width, 4)[..., :3] if rgb else None
-        return Rendered(image, seg, depth), raw_seg
+        return Rendered(image, seg, depth)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
