@@ -82,6 +82,29 @@ def test_a_keypoint_projected_outside_the_image_gets_no_peak(episode_dir, panda)
     assert rec["out_of_frame"] == int(far.sum())
 
 
+def test_labels_under_the_outline_pose_do_not_inherit_the_detectors_bias(episode_dir, panda):
+    """Detections pushed 10 px away from the robot's centre in every frame (a biased detector: the
+    keypoints alone put the robot too close). The outline pose ignores the bias, so the labels sit
+    near the true projections although the detections are 10 px off, an error the looser outline
+    limit accepts; the keypoint pose inherits the bias."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, T, kp3d = _true_detections(ep, panda, np.random.default_rng(6))
+    uv_true, _ = project_with_depth(T, ep.intrinsics.K, kp3d)
+    away = det.uv - det.uv.mean(1, keepdims=True)
+    det.uv = det.uv + 10.0 * away / np.linalg.norm(away, axis=-1, keepdims=True)
+    errors, records = {}, {}
+    for outline in (True, False):
+        cfg = PseudoLabelConfig(episodes=[], out="unused", label_radius=0.04, outline=outline)
+        lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg)
+        assert lab is not None, rec
+        assert rec["pose"] == ("outline" if outline else "keypoints")
+        labelled = (lab.weight == 1.0) & lab.in_frame
+        errors[outline] = np.median(np.linalg.norm(lab.uv[labelled] - uv_true[labelled], axis=-1))
+        records[outline] = rec
+    assert errors[True] < 2.0 and errors[True] < 0.5 * errors[False], errors
+    assert records[True]["reprojection_median_px"] > 0.02 * 400  # above the keypoint limit: only the outline's admits it
+
+
 def test_detections_that_fit_no_pose_give_no_labels(episode_dir, panda):
     ep = load_episode(episode_dir, panda.joint_names)
     det, _, _ = _true_detections(ep, panda, np.random.default_rng(2))

@@ -280,6 +280,7 @@ def selftrain_cmd(
     source: Optional[list[Path]] = typer.Option(None, help="labels: labelled synthetic folder(s) from `ctrnetx synth` mixed into every batch, so the model does not forget."),
     source_fraction: float = typer.Option(0.875, help="labels: share of every batch from --source, in [0, 1)."),
     max_episode_error: float = typer.Option(0.02, help="labels: episodes whose median reprojection error is above this fraction of the image diagonal give no labels."),
+    max_outline_episode_error: float = typer.Option(0.04, help="labels: the same limit for episodes whose pose was refined on the robot's outline (the labels then rest on the outline; the keypoints' error is mostly the bias being removed)."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (default 5e-5, Adam(W))."),
     frames_per_step: int = typer.Option(4, help="silhouette: frames of one episode per step."),
     pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="silhouette: weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only."),
@@ -302,7 +303,7 @@ def selftrain_cmd(
         robot = load_robot(robots.pop())
         if not source:
             typer.echo("note: no --source given; without synthetic frames mixed in, self-training drifted on the measured domain shift (README)")
-        cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, rounds=rounds, steps_per_round=steps, source=[str(s) for s in source or []], source_fraction=source_fraction, seed=seed, max_episode_error=max_episode_error)
+        cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, rounds=rounds, steps_per_round=steps, source=[str(s) for s in source or []], source_fraction=source_fraction, seed=seed, max_episode_error=max_episode_error, max_outline_episode_error=max_outline_episode_error)
         if lr is not None:
             cfg.lr = lr
         r = selftrain_labels(cfg, [load_episode(p, robot.joint_names) for p in episodes])

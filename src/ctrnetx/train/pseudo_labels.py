@@ -18,9 +18,11 @@ with a single `T_cam_base`. Each round:
    - *out of frame*: a keypoint projected clearly outside the image is taught "no peak" (weight
      `out_of_frame_weight`), which is what partial views need;
    - every other keypoint gets no loss.
-   Episodes whose pose rests on too few keypoints, whose keypoints disagree with it (median
-   reprojection error above `max_episode_error`) or where fewer than `min_labels_per_frame`
-   detections per frame agree with it give no labels;
+   Episodes whose calibration verdict is `doubtful`, whose pose rests on too few keypoints, whose
+   keypoints disagree with it (median reprojection error above `max_episode_error`, or
+   `max_outline_episode_error` when the pose was refined on the robot's outline and the
+   outline lies on image edges) or where fewer than `min_labels_per_frame` detections per frame
+   agree with it give no labels;
 3. the student learns those labels on strongly augmented copies of the frames (the pre-training
    augmentations: geometry, colour, blur, noise, occluders), with the teacher's robot mask and
    part probabilities as soft targets, mixed with labelled synthetic frames of the pre-training
@@ -78,6 +80,12 @@ class PseudoLabelConfig:
     out_of_frame_weight: float = 1.0  # weight of "no peak" for keypoints projected outside the image
     out_of_frame_margin: float = 0.03  # ... by more than this fraction of the diagonal
     max_episode_error: float = 0.02  # episodes whose median reprojection error exceeds this fraction of the diagonal give no labels
+    # ... when the pose was refined on the robot's outline (`outline`), the labels rest on the
+    # outline and the keypoints' disagreement with it is mostly the detector's bias, which is what
+    # self-training is to remove: the limit is then this looser one, and the outline itself must
+    # lie on image edges (`OutlineConfig.min_edge_share`). On panda_1 the outline pose is 2.0 px
+    # (median) from the reference projections while the detections are 8.7 px from it.
+    max_outline_episode_error: float = 0.04
     min_episode_keypoints: int = 20  # ... and those whose pose rests on fewer keypoints
     outline: bool = True  # label under the episode pose refined on the robot's outline (`pipeline.outline`)
     refine_rounds: int = 0  # in the first N rounds, each episode's pose is refined against the teacher's masks before labelling; ~30 s per episode, no better on validation episodes (README)
@@ -127,8 +135,15 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     record.update(keypoints_used=int(used.sum()), reprojection_median_px=round(float(err_med), 3))
     if used.sum() < cfg.min_episode_keypoints:
         return None, {**record, "skipped": f"the pose rests on {int(used.sum())} keypoints, fewer than {cfg.min_episode_keypoints}"}
-    if err_med > cfg.max_episode_error * diag:
-        return None, {**record, "skipped": f"median reprojection error {err_med:.1f} px, above {cfg.max_episode_error * diag:.1f} px ({100 * cfg.max_episode_error:g} % of the diagonal)"}
+    outline = cal.summary.get("outline") or {}
+    on_outline = bool(outline.get("kept"))
+    record["pose"] = "outline" if on_outline else "keypoints"
+    verdict = cal.summary.get("verdict", {})
+    if verdict.get("label") == "doubtful":
+        return None, {**record, "skipped": f"the calibration is doubtful: {'; '.join(verdict.get('reasons', []))}"}
+    limit = cfg.max_outline_episode_error if on_outline else cfg.max_episode_error
+    if err_med > limit * diag:
+        return None, {**record, "skipped": f"median reprojection error {err_med:.1f} px, above {limit * diag:.1f} px ({100 * limit:g} % of the diagonal)"}
     kp3d = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), keypoint_set).numpy()
     proj, z = project_with_depth(T_label, intr.K, kp3d, ep.distortion)
     dist = np.linalg.norm(proj - det.uv, axis=-1)
