@@ -226,7 +226,11 @@ def test_calibrate_on_a_dataset_root_says_it_holds_episodes(good_episode, tmp_pa
 def test_selftrain_errors_are_one_line(good_episode, tmp_path, random_model):
     _assert_one_line_error(run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r1"), "--method", "bogus"), "unknown self-training method")
     # an untrained model finds no keypoints that agree with one pose: nothing to learn from
-    r = run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r2"), "--init", random_model, "--steps", "1", "--rounds", "1")
+    r = run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r2"), "--init", random_model, "--steps", "1", "--rounds", "1", "--source-frames", "3")
     _assert_one_line_error(r, "no episode gave pseudo-labels")
-    assert "no --source given" in r.stdout  # the advice to mix in synthetic frames
+    # without --source, labelled synthetic frames at the episode's size are rendered into the run folder
+    assert "no --source given: rendering 3 labelled synthetic frames at 160x120" in r.stdout
+    from ctrnetx.data.frames import list_frames
+
+    assert len(list_frames([str(tmp_path / "r2" / "source")])) == 3
     assert os.path.exists(tmp_path / "r2" / "labels_0.json")  # the record of why is kept

@@ -277,8 +277,9 @@ def selftrain_cmd(
     method: str = typer.Option("labels", help="'labels': pseudo-labels checked by each episode's pose, learnt on augmented frames; 'silhouette': differentiable PnP and rendered silhouette against the predicted masks (CtRNet's scheme)."),
     steps: int = typer.Option(300, help="Optimiser steps (per round with --method labels)."),
     rounds: int = typer.Option(3, min=1, help="labels: label-and-train rounds; each round labels with the latest model."),
-    source: Optional[list[Path]] = typer.Option(None, help="labels: labelled synthetic folder(s) from `ctrnetx synth` mixed into every batch, so the model does not forget."),
+    source: Optional[list[Path]] = typer.Option(None, help="labels: labelled synthetic folder(s) from `ctrnetx synth` mixed into every batch, so the model does not forget (default: 1,500 full-view frames at the episodes' size, rendered once into OUT/source)."),
     source_fraction: float = typer.Option(0.875, help="labels: share of every batch from --source, in [0, 1)."),
+    source_frames: int = typer.Option(1500, min=1, help="labels, without --source: how many synthetic frames to render into OUT/source."),
     max_episode_error: float = typer.Option(0.02, help="labels: episodes whose median reprojection error is above this fraction of the image diagonal give no labels."),
     max_outline_episode_error: float = typer.Option(0.04, help="labels: the same limit for episodes whose pose was refined on the robot's outline (the labels then rest on the outline; the keypoints' error is mostly the bias being removed)."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (default 5e-5, Adam(W))."),
@@ -300,13 +301,18 @@ def selftrain_cmd(
         robots = {robot_ref_of(p) for p in episodes}
         if len(robots) > 1:
             raise InputError(f"the episodes are of several robots ({', '.join(sorted(robots))}); self-train on one robot's episodes")
-        robot = load_robot(robots.pop())
-        if not source:
-            typer.echo("note: no --source given; without synthetic frames mixed in, self-training drifted on the measured domain shift (README)")
-        cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, rounds=rounds, steps_per_round=steps, source=[str(s) for s in source or []], source_fraction=source_fraction, seed=seed, max_episode_error=max_episode_error, max_outline_episode_error=max_outline_episode_error)
+        robot_ref = robots.pop()
+        robot = load_robot(robot_ref)
+        loaded = [load_episode(p, robot.joint_names) for p in episodes]
+        source_dirs = [str(s) for s in source or []]
+        if not source_dirs and source_fraction > 0:
+            source_dirs = [_default_source(out / "source", source_frames, robot_ref, loaded[0].intrinsics.width, loaded[0].intrinsics.height)]
+        elif not source_dirs:
+            typer.echo("note: no synthetic frames mixed in (--source-fraction 0); without them self-training drifted on the measured domain shift (README)")
+        cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, rounds=rounds, steps_per_round=steps, source=source_dirs, source_fraction=source_fraction, seed=seed, max_episode_error=max_episode_error, max_outline_episode_error=max_outline_episode_error)
         if lr is not None:
             cfg.lr = lr
-        r = selftrain_labels(cfg, [load_episode(p, robot.joint_names) for p in episodes])
+        r = selftrain_labels(cfg, loaded)
         for rec in r["rounds"]:
             typer.echo(f"round {rec['round'] + 1}: pseudo-labels from {rec['episodes_labelled']} of {r['episodes']} episodes ({rec['frames']} frames)")
     elif method == "silhouette":
@@ -324,6 +330,19 @@ def selftrain_cmd(
     else:
         raise InputError(f"unknown self-training method '{method}': use labels or silhouette")
     typer.echo(f"model: {r['model']}  (evaluate it on episodes it was not trained on)")
+
+
+DEFAULT_SOURCE_SEED = 11  # of the synthetic frames `selftrain` renders when given no --source
+
+
+def _default_source(folder: Path, frames: int, robot_ref: str, width: int, height: int) -> str:
+    """Render (once; resumable) `frames` labelled synthetic frames to mix into self-training, full
+    views at the episodes' image size, into `folder`; returns its path."""
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+
+    typer.echo(f"no --source given: rendering {frames} labelled synthetic frames at {width}x{height} into {folder} (once; 1,500 take about a minute on 2 cores), mixed into every batch so that the model does not forget")
+    generate(SynthJob(str(folder), frames, DEFAULT_SOURCE_SEED, robot_ref, 2), config_from_options("full", width, height, 30), progress=sys.stderr.isatty(), leave_bar=False)
+    return str(folder)
 
 
 train_app = typer.Typer(no_args_is_help=True, help="Train models: keypoints (synthetic pre-training), visibility (few-shot).")

@@ -185,7 +185,7 @@ def pending_work(job: SynthJob, cfg: SynthConfig) -> list:
     return [(job.out, job.seed, g, idx) for g, idx in sorted(groups.items())]
 
 
-def generate(job: SynthJob, cfg: SynthConfig, progress: bool = True) -> dict:
+def generate(job: SynthJob, cfg: SynthConfig, progress: bool = True, leave_bar: bool = True) -> dict:
     """Generate (or finish) a synthetic dataset. Returns the manifest. Resumable and deterministic."""
     if cfg.regime not in REGIMES:
         raise InputError(f"unknown regime '{cfg.regime}': use one of {', '.join(REGIMES)}")
@@ -214,7 +214,7 @@ def generate(job: SynthJob, cfg: SynthConfig, progress: bool = True) -> dict:
     total = job.num * (cfg.frames if cfg.regime == "episode" else 1)
     remaining = len(tasks) * cfg.frames if cfg.regime == "episode" else sum(len(t[3]) for t in tasks)
     fn = _make_episode if cfg.regime == "episode" else _make_frame_group
-    bar = tqdm(total=total, initial=total - remaining, unit="img", desc=f"synth {cfg.regime}", disable=not progress)
+    bar = tqdm(total=total, initial=total - remaining, unit="img", desc=f"synth {cfg.regime}", disable=not progress, leave=leave_bar)
     if job.workers <= 1:
         _init_worker(job.robot, cfg)
         _worker["robot_ref"] = job.robot
