@@ -234,3 +234,16 @@ def test_selftrain_errors_are_one_line(good_episode, tmp_path, random_model):
 
     assert len(list_frames([str(tmp_path / "r2" / "source")])) == 3
     assert os.path.exists(tmp_path / "r2" / "labels_0.json")  # the record of why is kept
+
+
+def test_adapt_without_pseudo_labels_goes_on_with_the_starting_model(good_episode, tmp_path, random_model, capsys):
+    from pathlib import Path
+
+    from ctrnetx.cli import _adapt_to_episode
+    from ctrnetx.errors import InputError
+
+    # an untrained model: no keypoints agree with one pose, so nothing to adapt on
+    assert _adapt_to_episode(Path(good_episode), tmp_path / "adapt", Path(random_model), steps=1, source_frames=2) is None
+    assert "adaptation skipped, calibrating with the starting model: no episode gave pseudo-labels" in capsys.readouterr().out
+    with pytest.raises(InputError, match="episode folder not found"):
+        _adapt_to_episode(tmp_path / "nothing", tmp_path / "adapt2", None)

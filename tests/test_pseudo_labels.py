@@ -193,3 +193,16 @@ def test_masks_grow_frame_by_frame_for_long_episodes():
     grown = grow_masks(masks)
     assert grown.shape == masks.shape and grown.dtype == bool
     assert grown[7, 8:13, 13:18].all() and grown[7].sum() == 25 and grown.sum() == 25  # a 5x5 square, in its own frame only
+
+
+def test_calibrate_adapt_self_trains_on_the_episode_and_returns_that_model(episode_dir, tmp_path):
+    from pathlib import Path
+
+    from ctrnetx.cli import _adapt_to_episode
+
+    path = _adapt_to_episode(Path(episode_dir), tmp_path / "adapt", None, steps=1, source_frames=2)
+    assert path == str(tmp_path / "adapt" / "model.safetensors") and os.path.exists(path)
+    meta = model_metadata(path)
+    assert meta["selftrain_episodes"] == [os.path.abspath(episode_dir)] and int(meta["round"]) == 3
+    with open(tmp_path / "adapt" / "config.json") as f:
+        assert json.load(f)["source"] == [str(tmp_path / "adapt" / "source")]  # synthetic frames rendered for it

@@ -97,12 +97,17 @@ def calibrate_cmd(
     refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks (about 30 s per episode on 2 cores)."),
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
     outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP (about 10 s on 2 cores)."),
+    adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 15 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
+    adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 3 rounds."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
     cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline)
-    res = calibrate_episode(str(episode), str(out), str(model) if model else None, cfg, overlays=overlays, video=video)
+    model_path = str(model) if model else None
+    if adapt:
+        model_path = _adapt_to_episode(episode, out / "adapt", model, adapt_steps) or model_path
+    res = calibrate_episode(str(episode), str(out), model_path, cfg, overlays=overlays, video=video)
     _print_calibration(res)
     if res.get("replaced_earlier_files"):
         typer.echo(f"{out} held an earlier calibration: its {res['replaced_earlier_files']} file(s) (calibration.json, overlays, video) were replaced")
@@ -112,6 +117,27 @@ def calibrate_cmd(
         typer.echo(f"overlays: {len(ov['pngs'])} PNGs in {out / 'overlays'}" + (f", video: {ov['video']}" if ov.get("video") else ""))
     elif ov.get("skipped"):
         typer.echo(f"no overlays: {ov['skipped']}")
+
+
+ADAPT_SOURCE_FRACTION = 0.875  # share of synthetic frames in each batch of `calibrate --adapt`
+
+
+def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
+    """`calibrate --adapt`: self-train `init` (None: the built-in model) on the episode into the
+    run folder `run` (resumable; 3 rounds of `steps`, `source_frames` synthetic frames mixed in).
+    Returns the adapted model's path, or None (with a note) when the episode gave no
+    pseudo-labels, so that calibration goes on with the starting model."""
+    if not episode.is_dir():
+        raise InputError(f"episode folder not found: {episode}")
+    try:
+        r = _selftrain_by_labels([str(episode)], run, init, None, source_frames, {"source_fraction": ADAPT_SOURCE_FRACTION, "steps_per_round": steps})
+    except InputError as e:
+        if not str(e).startswith("no episode gave pseudo-labels"):
+            raise
+        typer.echo(f"adaptation skipped, calibrating with the starting model: {e}")
+        return None
+    typer.echo(f"adapted the keypoint model to this episode: {r['model']}")
+    return r["model"]
 
 
 def _print_calibration(res: dict) -> None:
@@ -294,25 +320,10 @@ def selftrain_cmd(
 
     episodes = [ep for d in data for ep in find_episodes(str(d))]
     if method == "labels":
-        from ctrnetx.data.episode import load_episode, robot_ref_of
-        from ctrnetx.robot.spec import load_robot
-        from ctrnetx.train.pseudo_labels import PseudoLabelConfig, selftrain_labels
-
-        robots = {robot_ref_of(p) for p in episodes}
-        if len(robots) > 1:
-            raise InputError(f"the episodes are of several robots ({', '.join(sorted(robots))}); self-train on one robot's episodes")
-        robot_ref = robots.pop()
-        robot = load_robot(robot_ref)
-        loaded = [load_episode(p, robot.joint_names) for p in episodes]
-        source_dirs = [str(s) for s in source or []]
-        if not source_dirs and source_fraction > 0:
-            source_dirs = [_default_source(out / "source", source_frames, robot_ref, loaded[0].intrinsics.width, loaded[0].intrinsics.height)]
-        elif not source_dirs:
-            typer.echo("note: no synthetic frames mixed in (--source-fraction 0); without them self-training drifted on the measured domain shift (README)")
-        cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, rounds=rounds, steps_per_round=steps, source=source_dirs, source_fraction=source_fraction, seed=seed, max_episode_error=max_episode_error, max_outline_episode_error=max_outline_episode_error)
+        overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error}
         if lr is not None:
-            cfg.lr = lr
-        r = selftrain_labels(cfg, loaded)
+            overrides["lr"] = lr
+        r = _selftrain_by_labels(episodes, out, init, source, source_frames, overrides)
         for rec in r["rounds"]:
             typer.echo(f"round {rec['round'] + 1}: pseudo-labels from {rec['episodes_labelled']} of {r['episodes']} episodes ({rec['frames']} frames)")
     elif method == "silhouette":
@@ -343,6 +354,32 @@ def _default_source(folder: Path, frames: int, robot_ref: str, width: int, heigh
     typer.echo(f"no --source given: rendering {frames} labelled synthetic frames at {width}x{height} into {folder} (once; 1,500 take about a minute on 2 cores), mixed into every batch so that the model does not forget")
     generate(SynthJob(str(folder), frames, DEFAULT_SOURCE_SEED, robot_ref, 2), config_from_options("full", width, height, 30), progress=sys.stderr.isatty(), leave_bar=False)
     return str(folder)
+
+
+def _selftrain_by_labels(episodes: list[str], out: Path, init: Optional[Path], source: Optional[list[Path]], source_frames: int, overrides: dict) -> dict:
+    """Self-train by pseudo-labels (`train.pseudo_labels`) on the episode folders `episodes` into
+    the run folder `out`; without `source`, labelled synthetic frames are rendered into OUT/source.
+    `overrides`: PseudoLabelConfig fields. Returns selftrain_labels' summary."""
+    from ctrnetx.data.episode import load_episode, robot_ref_of
+    from ctrnetx.robot.spec import load_robot
+    from ctrnetx.train.pseudo_labels import PseudoLabelConfig, selftrain_labels
+
+    if not episodes:
+        raise InputError("no episodes to self-train on")
+    robots = {robot_ref_of(p) for p in episodes}
+    if len(robots) > 1:
+        raise InputError(f"the episodes are of several robots ({', '.join(sorted(robots))}); self-train on one robot's episodes")
+    robot_ref = robots.pop()
+    robot = load_robot(robot_ref)
+    loaded = [load_episode(p, robot.joint_names) for p in episodes]
+    cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, **overrides)
+    source_dirs = [str(s) for s in source or []]
+    if not source_dirs and cfg.source_fraction > 0:
+        source_dirs = [_default_source(out / "source", source_frames, robot_ref, loaded[0].intrinsics.width, loaded[0].intrinsics.height)]
+    elif not source_dirs:
+        typer.echo("note: no synthetic frames mixed in (--source-fraction 0); without them self-training drifted on the measured domain shift (README)")
+    cfg.source = source_dirs
+    return selftrain_labels(cfg, loaded)
 
 
 train_app = typer.Typer(no_args_is_help=True, help="Train models: keypoints (synthetic pre-training), visibility (few-shot).")
