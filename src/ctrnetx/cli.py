@@ -119,7 +119,10 @@ def calibrate_cmd(
         typer.echo(f"no overlays: {ov['skipped']}")
 
 
-ADAPT_SOURCE_FRACTION = 0.875  # share of synthetic frames in each batch of `calibrate --adapt`
+# share of synthetic frames in each batch of `calibrate --adapt`: the model is for this episode, so
+# fewer are mixed in than `selftrain` mixes in for models meant to serve other episodes; on panda_1
+# (a development choice) 7/8, 1/2 and 1/4 gave single-frame AUC 36.0, 41.0 and 46.9 (README)
+ADAPT_SOURCE_FRACTION = 0.25
 
 
 def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
