@@ -203,6 +203,6 @@ def test_calibrate_adapt_self_trains_on_the_episode_and_returns_that_model(episo
     path = _adapt_to_episode(Path(episode_dir), tmp_path / "adapt", None, steps=1, source_frames=2)
     assert path == str(tmp_path / "adapt" / "model.safetensors") and os.path.exists(path)
     meta = model_metadata(path)
-    assert meta["selftrain_episodes"] == [os.path.abspath(episode_dir)] and int(meta["round"]) == 3
+    assert meta["selftrain_episodes"] == [os.path.abspath(episode_dir)] and int(meta["round"]) == 5
     with open(tmp_path / "adapt" / "config.json") as f:
         assert json.load(f)["source"] == [str(tmp_path / "adapt" / "source")]  # synthetic frames rendered for it

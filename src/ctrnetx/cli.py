@@ -97,8 +97,8 @@ def calibrate_cmd(
     refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks (about 30 s per episode on 2 cores)."),
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
     outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP (about 10 s on 2 cores)."),
-    adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 15 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
-    adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 3 rounds."),
+    adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
+    adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
@@ -121,19 +121,21 @@ def calibrate_cmd(
 
 # share of synthetic frames in each batch of `calibrate --adapt`: the model is for this episode, so
 # fewer are mixed in than `selftrain` mixes in for models meant to serve other episodes; on panda_1
-# (a development choice) 7/8, 1/2 and 1/4 gave single-frame AUC 36.0, 41.0 and 46.9 (README)
+# (a development choice) 7/8, 1/2 and 1/4 gave single-frame AUC 36.0, 41.0 and 46.9 in 3 rounds,
+# 1/4 in 5 rounds 51.7 (README)
 ADAPT_SOURCE_FRACTION = 0.25
+ADAPT_ROUNDS = 5
 
 
 def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
     """`calibrate --adapt`: self-train `init` (None: the built-in model) on the episode into the
-    run folder `run` (resumable; 3 rounds of `steps`, `source_frames` synthetic frames mixed in).
+    run folder `run` (resumable; `ADAPT_ROUNDS` rounds of `steps`, `source_frames` synthetic frames mixed in).
     Returns the adapted model's path, or None (with a note) when the episode gave no
     pseudo-labels, so that calibration goes on with the starting model."""
     if not episode.is_dir():
         raise InputError(f"episode folder not found: {episode}")
     try:
-        r = _selftrain_by_labels([str(episode)], run, init, None, source_frames, {"source_fraction": ADAPT_SOURCE_FRACTION, "steps_per_round": steps})
+        r = _selftrain_by_labels([str(episode)], run, init, None, source_frames, {"source_fraction": ADAPT_SOURCE_FRACTION, "rounds": ADAPT_ROUNDS, "steps_per_round": steps})
     except InputError as e:
         if not str(e).startswith("no episode gave pseudo-labels"):
             raise
