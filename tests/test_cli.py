@@ -229,7 +229,7 @@ def test_selftrain_errors_are_one_line(good_episode, tmp_path, random_model):
     r = run_cli("selftrain", "--data", good_episode, "--out", str(tmp_path / "r2"), "--init", random_model, "--steps", "1", "--rounds", "1", "--source-frames", "3")
     _assert_one_line_error(r, "no episode gave pseudo-labels")
     # without --source, labelled synthetic frames at the episode's size are rendered into the run folder
-    assert "no --source given: rendering 3 labelled synthetic frames at 160x120" in r.stdout
+    assert "rendering 3 labelled synthetic frames at 160x120" in r.stdout
     from ctrnetx.data.frames import list_frames
 
     assert len(list_frames([str(tmp_path / "r2" / "source")])) == 3

@@ -356,7 +356,7 @@ def _default_source(folder: Path, frames: int, robot_ref: str, width: int, heigh
     views at the episodes' image size, into `folder`; returns its path."""
     from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 
-    typer.echo(f"no --source given: rendering {frames} labelled synthetic frames at {width}x{height} into {folder} (once; 1,500 take about a minute on 2 cores), mixed into every batch so that the model does not forget")
+    typer.echo(f"rendering {frames} labelled synthetic frames at {width}x{height} into {folder} (once; 1,500 take about a minute on 2 cores), mixed into every batch so that the model does not forget")
     generate(SynthJob(str(folder), frames, DEFAULT_SOURCE_SEED, robot_ref, 2), config_from_options("full", width, height, 30), progress=sys.stderr.isatty(), leave_bar=False)
     return str(folder)
 
