@@ -114,7 +114,7 @@ def test_detections_that_fit_no_pose_give_no_labels(episode_dir, panda):
     # good detections with 3 px noise, but a limit tighter than their error: skipped, and the record says why
     det, _, _ = _true_detections(ep, panda, np.random.default_rng(4))
     det.uv += np.random.default_rng(5).normal(0, 3.0, det.uv.shape)
-    lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, PseudoLabelConfig(episodes=[], out="unused", max_episode_error=0.001))
+    lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, PseudoLabelConfig(episodes=[], out="unused", max_episode_error=0.001, max_outline_episode_error=0.001))
     assert lab is None and rec["skipped"].startswith("median reprojection error") and "% of the diagonal" in rec["skipped"]
 
 
