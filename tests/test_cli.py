@@ -10,7 +10,6 @@ import sys
 import numpy as np
 import pytest
 
-from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 
 
 def run_cli(*args, cwd=None):
@@ -27,10 +26,8 @@ def test_help_lists_every_command():
 
 
 @pytest.fixture(scope="module")
-def good_episode(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("cli"))
-    generate(SynthJob(out, 1, seed=2, workers=1), config_from_options("episode", 160, 120, 3), progress=False)
-    return os.path.join(out, "episodes", "episode_00000")
+def good_episode(render_episode):
+    return render_episode(seed=2, frames=3, width=160, height=120)
 
 
 @pytest.fixture(scope="module")

@@ -11,15 +11,12 @@ import torch
 
 from ctrnetx.data.episode import load_episode
 from ctrnetx.data.loaders import convert, kabsch
-from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 from ctrnetx.errors import InputError
 
 
 @pytest.fixture(scope="module")
-def synthetic_episode(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("src"))
-    generate(SynthJob(out, 1, seed=21, workers=1), config_from_options("episode", 160, 120, 4), progress=False)
-    return os.path.join(out, "episodes", "episode_00000")
+def synthetic_episode(render_episode):
+    return render_episode(seed=21, frames=4, width=160, height=120)
 
 
 def test_kabsch_recovers_transform():

@@ -2,14 +2,12 @@
 robot's image edges, leaves a pose alone when the image has no edges, and its parts do what
 their docstrings say."""
 
-import os
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from ctrnetx.data.episode import load_episode
-from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 from ctrnetx.eval.episode_eval import episode_errors, load_ground_truth
 from ctrnetx.pipeline.outline import (
     OutlineAligner,
@@ -23,12 +21,8 @@ from ctrnetx.pipeline.outline import (
 
 
 @pytest.fixture(scope="module")
-def episode_dir(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("outline"))
-    cfg = config_from_options("episode", 320, 240, 10)
-    cfg.p_episode_partial = 0.0  # a full view: every link's outline in the image
-    generate(SynthJob(out, 1, seed=21, workers=1), cfg, progress=False)
-    return os.path.join(out, "episodes", "episode_00000")
+def episode_dir(render_episode):
+    return render_episode(seed=21, frames=10, full_view=True)  # every link's outline in the image
 
 
 def _moved(T, deg, metres, seed=0):

@@ -1,14 +1,12 @@
 """Calibration logic on synthetic episodes with oracle detections (ground-truth projections plus
 noise and outliers), so the geometry is tested apart from the network."""
 
-import os
 
 import numpy as np
 import pytest
 import torch
 
 from ctrnetx.data.episode import load_episode
-from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 from ctrnetx.eval.episode_eval import episode_errors, load_ground_truth
 from ctrnetx.pipeline.calibrate import (
     CalibrationConfig,
@@ -19,11 +17,8 @@ from ctrnetx.pipeline.detect import Detections
 
 
 @pytest.fixture(scope="module")
-def episode_dir(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("ep"))
-    cfg = config_from_options("episode", 320, 240, 12)
-    generate(SynthJob(out, 1, seed=11, workers=1), cfg, progress=False)
-    return os.path.join(out, "episodes", "episode_00000")
+def episode_dir(render_episode):
+    return render_episode(seed=11, frames=12)
 
 
 def _oracle(ep, gt, panda, noise_px, outlier_frac, seed=0):

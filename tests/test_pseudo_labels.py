@@ -22,11 +22,8 @@ from ctrnetx.train.pseudo_labels import PseudoLabelConfig, PseudoLabelDataset, l
 
 
 @pytest.fixture(scope="module")
-def episode_dir(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("pl"))
-    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 6), p_episode_partial=0.0)
-    generate(SynthJob(out, 1, seed=2001, workers=1), cfg, progress=False)
-    return os.path.join(out, "episodes", "episode_00000")
+def episode_dir(render_episode):
+    return render_episode(seed=2001, frames=6, full_view=True)
 
 
 def _true_detections(ep, panda, rng, keypoint_set="dense"):

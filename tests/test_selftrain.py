@@ -1,7 +1,6 @@
 """Self-training: gradients reach the keypoint heatmaps through PnP and the silhouette, the loop
 writes a model and resumes, and a run refuses other settings in its folder."""
 
-import dataclasses
 import json
 import os
 
@@ -9,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
 from ctrnetx.errors import InputError
 from ctrnetx.models.store import load_model, model_metadata
 from ctrnetx.render.silhouette import RobotMeshes, SilhouetteSettings
@@ -17,11 +15,8 @@ from ctrnetx.train.selftrain import SelfTrainConfig, _prepare_states, selftrain,
 
 
 @pytest.fixture(scope="module")
-def full_episode(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("st"))
-    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 6), p_episode_partial=0.0)  # whole robot in view
-    generate(SynthJob(out, 1, seed=2001, workers=1), cfg, progress=False)
-    return os.path.join(out, "episodes", "episode_00000")
+def full_episode(render_episode):
+    return render_episode(seed=2001, frames=6, full_view=True)  # whole robot in view
 
 
 def test_step_gradient_reaches_the_heatmap_head(full_episode, panda):
