@@ -132,13 +132,14 @@ def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int
     run folder `run` (resumable; `ADAPT_ROUNDS` rounds of `steps`, `source_frames` synthetic frames mixed in).
     Returns the adapted model's path, or None (with a note) when the episode gave no
     pseudo-labels, so that calibration goes on with the starting model."""
+    from ctrnetx.train.pseudo_labels import NoPseudoLabelsError, selftrain_episodes
+
     if not episode.is_dir():
         raise InputError(f"episode folder not found: {episode}")
     try:
-        r = _selftrain_by_labels([str(episode)], run, init, None, source_frames, {"source_fraction": ADAPT_SOURCE_FRACTION, "rounds": ADAPT_ROUNDS, "steps_per_round": steps})
-    except InputError as e:
-        if not str(e).startswith("no episode gave pseudo-labels"):
-            raise
+        r = selftrain_episodes([str(episode)], str(run), str(init) if init else None, source_frames=source_frames, note=typer.echo,
+                               progress=sys.stderr.isatty(), source_fraction=ADAPT_SOURCE_FRACTION, rounds=ADAPT_ROUNDS, steps_per_round=steps)
+    except NoPseudoLabelsError as e:
         typer.echo(f"adaptation skipped, calibrating with the starting model: {e}")
         return None
     typer.echo(f"adapted the keypoint model to this episode: {r['model']}")
@@ -325,10 +326,12 @@ def selftrain_cmd(
 
     episodes = [ep for d in data for ep in find_episodes(str(d))]
     if method == "labels":
+        from ctrnetx.train.pseudo_labels import selftrain_episodes
+
         overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error}
         if lr is not None:
             overrides["lr"] = lr
-        r = _selftrain_by_labels(episodes, out, init, source, source_frames, overrides)
+        r = selftrain_episodes(episodes, str(out), str(init) if init else None, [str(x) for x in source or []], source_frames, note=typer.echo, progress=sys.stderr.isatty(), **overrides)
         for rec in r["rounds"]:
             typer.echo(f"round {rec['round'] + 1}: pseudo-labels from {rec['episodes_labelled']} of {r['episodes']} episodes ({rec['frames']} frames)")
     elif method == "silhouette":
@@ -346,45 +349,6 @@ def selftrain_cmd(
     else:
         raise InputError(f"unknown self-training method '{method}': use labels or silhouette")
     typer.echo(f"model: {r['model']}  (evaluate it on episodes it was not trained on)")
-
-
-DEFAULT_SOURCE_SEED = 11  # of the synthetic frames `selftrain` renders when given no --source
-
-
-def _default_source(folder: Path, frames: int, robot_ref: str, width: int, height: int) -> str:
-    """Render (once; resumable) `frames` labelled synthetic frames to mix into self-training, full
-    views at the episodes' image size, into `folder`; returns its path."""
-    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
-
-    typer.echo(f"rendering {frames} labelled synthetic frames at {width}x{height} into {folder} (once; 1,500 take about a minute on 2 cores), mixed into every batch so that the model does not forget")
-    generate(SynthJob(str(folder), frames, DEFAULT_SOURCE_SEED, robot_ref, 2), config_from_options("full", width, height, 30), progress=sys.stderr.isatty(), leave_bar=False)
-    return str(folder)
-
-
-def _selftrain_by_labels(episodes: list[str], out: Path, init: Optional[Path], source: Optional[list[Path]], source_frames: int, overrides: dict) -> dict:
-    """Self-train by pseudo-labels (`train.pseudo_labels`) on the episode folders `episodes` into
-    the run folder `out`; without `source`, labelled synthetic frames are rendered into OUT/source.
-    `overrides`: PseudoLabelConfig fields. Returns selftrain_labels' summary."""
-    from ctrnetx.data.episode import load_episode, robot_ref_of
-    from ctrnetx.robot.spec import load_robot
-    from ctrnetx.train.pseudo_labels import PseudoLabelConfig, selftrain_labels
-
-    if not episodes:
-        raise InputError("no episodes to self-train on")
-    robots = {robot_ref_of(p) for p in episodes}
-    if len(robots) > 1:
-        raise InputError(f"the episodes are of several robots ({', '.join(sorted(robots))}); self-train on one robot's episodes")
-    robot_ref = robots.pop()
-    robot = load_robot(robot_ref)
-    loaded = [load_episode(p, robot.joint_names) for p in episodes]
-    cfg = PseudoLabelConfig(episodes=episodes, out=str(out), init=str(init) if init else None, **overrides)
-    source_dirs = [str(s) for s in source or []]
-    if not source_dirs and cfg.source_fraction > 0:
-        source_dirs = [_default_source(out / "source", source_frames, robot_ref, loaded[0].intrinsics.width, loaded[0].intrinsics.height)]
-    elif not source_dirs:
-        typer.echo("note: no synthetic frames mixed in (--source-fraction 0); without them self-training drifted on the measured domain shift (README)")
-    cfg.source = source_dirs
-    return selftrain_labels(cfg, loaded)
 
 
 train_app = typer.Typer(no_args_is_help=True, help="Train models: keypoints (synthetic pre-training), visibility (few-shot).")

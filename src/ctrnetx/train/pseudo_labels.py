@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.data.augment import AugmentConfig, augment_sample
-from ctrnetx.data.episode import Episode
+from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
 from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
 from ctrnetx.data.io import keep_jsonl_records, read_image, write_json
 from ctrnetx.errors import InputError
@@ -62,6 +62,13 @@ from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
 from ctrnetx.train.keypoints import apply_gradients, collate_frames, keypoint_loss
 from ctrnetx.train.run_folder import RunFolder
+
+
+DEFAULT_SOURCE_SEED = 11  # of the synthetic frames rendered for `selftrain_episodes` when given none
+
+
+class NoPseudoLabelsError(InputError):
+    """No episode gave pseudo-labels: the starting model's keypoints agree with no pose."""
 
 
 @dataclass
@@ -310,7 +317,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
             with open(records_path) as f:
                 skipped = [r for r in json.load(f) if "skipped" in r]
             example = f" (for example {skipped[0]['episode']}: {skipped[0]['skipped']})" if skipped else ""
-            raise InputError(f"no episode gave pseudo-labels{example}: the starting model's keypoints do not agree well enough with one pose; self-train on episodes where more of the robot is in view, or allow a larger error with --max-episode-error (details: {records_path})")
+            raise NoPseudoLabelsError(f"no episode gave pseudo-labels{example}: the starting model's keypoints do not agree well enough with one pose; self-train on episodes where more of the robot is in view, or allow a larger error with --max-episode-error (details: {records_path})")
         target = PseudoLabelDataset([e for e, _ in kept], [lab for _, lab in kept], size, cfg.augment, cfg.seed + rnd)
         model.train()
         bar = tqdm(total=cfg.steps_per_round, initial=step, desc=f"round {rnd + 1}/{cfg.rounds}: train", unit="step", disable=None if progress else True)
@@ -340,3 +347,37 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
         summary_rounds.append({"round": rnd, "episodes_labelled": len(kept), "frames": len(target)})
         rnd, step = rnd + 1, 0
     return {"rounds": summary_rounds, "episodes": len(episodes), "model": os.path.join(cfg.out, "model.safetensors")}
+
+
+def render_source(folder: str, frames: int, robot_ref: str, width: int, height: int, progress: bool = True) -> str:
+    """Render (once; resumable) `frames` labelled synthetic full views at `width` x `height` into
+    `folder`, to mix into self-training; returns `folder`."""
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+
+    generate(SynthJob(folder, frames, DEFAULT_SOURCE_SEED, robot_ref, 2), config_from_options("full", width, height, 30), progress=progress, leave_bar=False)
+    return folder
+
+
+def selftrain_episodes(episode_dirs: list[str], out: str, init: str | None = None, source: list[str] | None = None, source_frames: int = 1500, note=print, progress: bool = True, **overrides) -> dict:
+    """`selftrain_labels` on episode folders of one robot, into the run folder `out`. Without
+    `source` (and with `source_fraction > 0`), `source_frames` labelled synthetic frames at the
+    episodes' image size are rendered into OUT/source first. `note` receives one-line messages;
+    `overrides`: PseudoLabelConfig fields. Returns selftrain_labels' summary."""
+    if not episode_dirs:
+        raise InputError("no episodes to self-train on")
+    robots = {robot_ref_of(p) for p in episode_dirs}
+    if len(robots) > 1:
+        raise InputError(f"the episodes are of several robots ({', '.join(sorted(robots))}); self-train on one robot's episodes")
+    robot_ref = robots.pop()
+    robot = load_robot(robot_ref)
+    episodes = [load_episode(p, robot.joint_names) for p in episode_dirs]
+    cfg = PseudoLabelConfig(episodes=list(episode_dirs), out=out, init=init, **overrides)
+    cfg.source = list(source or [])
+    if not cfg.source and cfg.source_fraction > 0:
+        w, h = episodes[0].intrinsics.width, episodes[0].intrinsics.height
+        folder = os.path.join(out, "source")
+        note(f"rendering {source_frames} labelled synthetic frames at {w}x{h} into {folder} (once; 1,500 take about a minute on 2 cores), mixed into every batch so that the model does not forget")
+        cfg.source = [render_source(folder, source_frames, robot_ref, w, h, progress)]
+    elif not cfg.source:
+        note("note: no synthetic frames mixed in (--source-fraction 0); without them self-training drifted on the measured domain shift (README)")
+    return selftrain_labels(cfg, episodes, progress)
