@@ -64,6 +64,7 @@ def score_episode(path: str, model, model_path: str | None, cfg_batch: Calibrati
     row["batch"]["bootstrap_sigma_translation_m"] = boot
     row["batch"]["sigma_covers_error"] = bool(np.isfinite(sigma) and row["batch"]["translation_m"] <= sigma)
     row["batch"]["verdict"] = batch.summary.get("verdict", {}).get("label", "-")
+    row["batch"]["outline_start"] = batch.summary.get("outline", {}).get("start", "-")
     single = calibrate_from_detections(ep, robot, kps.name, list(model.cfg.part_names), det, cfg_single)
     s_adds = [add_error(T, T_true, p) for T, p in zip(single.T_frames, dream)]
     row["single"] = summarize_add(s_adds)
@@ -77,23 +78,23 @@ def _mm(x: float) -> str:
 
 
 def print_tables(rows: list[dict]) -> None:
-    print("\n| episode | batch AUC | batch mean / median ADD mm | rot deg | trans mm | 1-sigma mm (reported / Jacobian) | covered | verdict | single AUC | single mean / median ADD mm | single success |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("\n| episode | batch AUC | batch mean / median ADD mm | rot deg | trans mm | 1-sigma mm (reported / Jacobian) | covered | verdict | outline start | single AUC | single mean / median ADD mm | single success |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         b, s = r["batch"], r["single"]
         print(
             f"| {r['episode']} | {100 * b['auc_add']:.1f} | {_mm(b['mean_add_m'])} / {_mm(b['median_add_m'])} | {b['rotation_deg']:.2f} | {_mm(b['translation_m'])} | "
-            f"{_mm(b['reported_sigma_translation_m'])} / {_mm(b['bootstrap_sigma_translation_m'])} | {'yes' if b['sigma_covers_error'] else 'no'} | {b['verdict']} | "
+            f"{_mm(b['reported_sigma_translation_m'])} / {_mm(b['bootstrap_sigma_translation_m'])} | {'yes' if b['sigma_covers_error'] else 'no'} | {b['verdict']} | {b.get('outline_start', '-')} | "
             f"{100 * s['auc_add']:.1f} | {_mm(s['mean_add_m'])} / {_mm(s['median_add_m'])} | {100 * s['success_rate']:.0f}% |"
         )
     if len(rows) > 1:
         cov = np.mean([r["batch"]["sigma_covers_error"] for r in rows])
         med = lambda key, mode="batch": np.median([r[mode][key] for r in rows])  # noqa: E731
         print(f"| **all {len(rows)}: mean AUC, median over episodes** | {np.mean([100 * r['batch']['auc_add'] for r in rows]):.1f} | {_mm(med('mean_add_m'))} / {_mm(med('median_add_m'))} | "
-              f"{med('rotation_deg'):.2f} | {_mm(med('translation_m'))} | - | {100 * cov:.0f}% | - | "
+              f"{med('rotation_deg'):.2f} | {_mm(med('translation_m'))} | - | {100 * cov:.0f}% | - | - | "
               f"{np.mean([100 * r['single']['auc_add'] for r in rows]):.1f} | {_mm(med('mean_add_m', 'single'))} / {_mm(med('median_add_m', 'single'))} | - |")
     for name, auc_b, add_b, auc_s, add_s in PAPER_ROWS:
-        print(f"| {name} | {auc_b} | {add_b} / - | - | - | - | - | - | {auc_s} | {add_s} / - | - |")
+        print(f"| {name} | {auc_b} | {add_b} / - | - | - | - | - | - | - | {auc_s} | {add_s} / - | - |")
     print("\n2D error of confident in-frame detections against the reference projections (px):")
     print("| episode | keypoints | median | p90 | under 3 px | " + " | ".join(rows[0]["detections_2d"]["parts"]) + " |")
     print("|---|---|---|---|---|" + "---|" * len(rows[0]["detections_2d"]["parts"]))

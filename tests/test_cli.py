@@ -213,6 +213,12 @@ def test_calibrate_says_where_results_went_and_replaces_stale_overlays(good_epis
     assert not stale.exists() and mine.exists()
     assert "were replaced" in r.stdout and "overlays: 2 PNGs" in r.stdout and "verdict:" in r.stdout
     assert len(list((out / "overlays").glob("*.png"))) == 2
+    with open(out / "calibration.json") as f:
+        outline = json.load(f)["outline"]
+    # the starts the outline alignment chose between, the keypoint estimate first, one chosen
+    starts = outline["starts"]
+    assert starts[0]["start"] == "keypoints" and [s["chosen"] for s in starts].count(True) == 1
+    assert outline["start"] in [s["start"] for s in starts] and all(0 <= s["keypoint_agreement"] <= 1 for s in starts)
 
 
 def test_calibrate_on_a_dataset_root_says_it_holds_episodes(good_episode, tmp_path):

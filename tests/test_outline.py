@@ -84,3 +84,39 @@ def test_frames_are_grouped_by_configuration():
     assert groups == [[0, 1, 2], [3, 4], [5], [6]]
     assert representative_frames(q, 40) == [1, 4, 5, 6]
     assert representative_frames(q, 2) == [1, 6]
+
+
+def _true_keypoint_agreement(panda, ep, T_true, radius_px=16.0):
+    """Pose -> share of the robot's dense keypoints that it reprojects within `radius_px` of where
+    the true pose puts them: the detections of a perfect detector."""
+    import torch
+
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "dense").numpy()
+    uv_true, _ = project_with_depth(T_true, ep.intrinsics.K, kp3d)
+    return lambda T: float((np.linalg.norm(project_with_depth(T, ep.intrinsics.K, kp3d)[0] - uv_true, axis=-1) < radius_px).mean())
+
+
+def test_a_start_far_off_in_depth_is_replaced_by_a_depth_scaled_one(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = T_true.copy()
+    T0[:3, 3] *= 1.3  # 30 % too far: the outline is too small to reach the robot's edges
+    agreement = _true_keypoint_agreement(panda, ep, T_true)
+    cfg = OutlineConfig(bootstrap=0, rounds=8)
+    T_plain, _ = align_outline(ep, panda, T0, cfg)
+    T, record = align_outline(ep, panda, T0, cfg, agreement)
+    plain = episode_errors(T_plain, T_true, panda, ep.joints)["add_m"]
+    chosen = episode_errors(T, T_true, panda, ep.joints)["add_m"]
+    assert record["start"] != "keypoints" and [r["chosen"] for r in record["starts"]].count(True) == 1
+    assert chosen < 0.01 and chosen < 0.5 * plain, (chosen, plain)
+
+
+def test_a_good_keypoint_estimate_keeps_its_start(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = _moved(T_true, 0.5, 0.005)
+    _, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, rounds=8), _true_keypoint_agreement(panda, ep, T_true))
+    assert record["start"] == "keypoints"
+    assert record["starts"][0]["keypoint_agreement"] > max(r["keypoint_agreement"] for r in record["starts"] if r["depth_scale"] in (0.7, 1.4))

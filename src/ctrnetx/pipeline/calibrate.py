@@ -50,6 +50,9 @@ class CalibrationConfig:
     outline: bool = True
     outline_rounds: int = 15
     outline_ignore_tool: bool = True
+    # ... from the better of several starts (the keypoint estimate and depth-scaled variants,
+    # `outline.choose_start`): a start far off in depth finds no edges to pull it back
+    outline_starts: bool = True
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -385,7 +388,14 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 shrink_points = tuple(robot.keypoints(q, kps.name, shrink=shrink + d * cfg.keypoint_shrink_std).numpy() for d in (-1, 1))
             summary["uncertainty"] = uncertainty(result, T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap, shrink_points)
             if cfg.outline:
-                T_final = _outline_step(episode, robot, T_final, summary, cfg)
+                selected = vis.keypoint_ok
+
+                def keypoint_agreement(T: np.ndarray) -> float:
+                    """Share of the selected detections that `T` reprojects within the RANSAC radius."""
+                    proj, _ = project_with_depth(T, K, kp3d, dist)
+                    return float((np.linalg.norm(proj - det.uv, axis=-1)[selected] < thr).mean()) if selected.any() else 0.0
+
+                T_final = _outline_step(episode, robot, T_final, summary, cfg, keypoint_agreement if cfg.outline_starts else None)
         else:
             summary["reason"] = result.reason
     else:
@@ -420,13 +430,15 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None)
 
 
-def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig) -> np.ndarray:
+def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, keypoint_agreement=None) -> np.ndarray:
     """Refine the keypoint estimate on the robot's outline (`pipeline.outline`); records what it did
-    in `summary["outline"]` (with the keypoint estimate) and returns the pose to report."""
+    in `summary["outline"]` (with the keypoint estimate) and returns the pose to report.
+    `keypoint_agreement` (pose -> share of the selected detections it explains): choose among
+    several starts first."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
     ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap)
-    T, record = align_outline(episode, robot, T_keypoints, ocfg)
+    T, record = align_outline(episode, robot, T_keypoints, ocfg, keypoint_agreement)
     dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
     dr = _angle_deg(T[:3, :3], T_keypoints[:3, :3])
     summary["outline"] = {**record, "min_edge_share": ocfg.min_edge_share, "moved_translation_m": dt, "moved_rotation_deg": dr, "T_cam_base_keypoints": T_keypoints.tolist()}

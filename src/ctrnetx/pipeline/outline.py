@@ -20,6 +20,7 @@ image.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -56,6 +57,21 @@ class OutlineConfig:
     # the ratio error / spread there has median 4.7)
     sigma_scale: float = 5.0
     min_edge_share: float = 0.5  # below this share of the outline on edges the result is doubtful
+    # Several starts (`choose_start`): the keypoint estimate with its translation scaled by these
+    # factors (depth is the weakest direction of a PnP on a small robot), each aligned briefly.
+    # Empty: the keypoint estimate only.
+    start_depth_scales: tuple[float, ...] = (0.7, 0.8, 0.9, 1.1, 1.25, 1.4)
+    start_rounds: int = 6
+    start_frames: int = 10
+    start_width_px: int = 160  # the brief alignments run on images downscaled to this width (cost)
+    # another start replaces the keypoint estimate only with this much more of its outline on
+    # edges (share) ... and no more than this much less keypoint agreement (share of inliers):
+    # in clutter a wrong pose finds edges too, but it does not also explain the detections
+    start_min_edge_gain: float = 0.02
+    start_max_agreement_loss: float = 0.02
+    # the full alignment from a winner other than the keypoint estimate starts from its briefly
+    # aligned pose, with the search radius starting here instead of at search_start_px
+    start_search_px: float = 6.0
 
 
 def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
@@ -221,30 +237,35 @@ class OutlineAligner:
         m, total = self._matches(T, joints, gradients, intr, within_px, self.cfg.sample_step_px * s, self.cfg.min_edge)
         return len(m.points) / total if total else 0.0
 
-    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics) -> tuple[np.ndarray, dict]:
+    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, rounds: int | None = None, uncertainty: bool = True, search_start_px: float | None = None, require_gain: bool = True) -> tuple[np.ndarray, dict]:
         """Refine `T0 (4, 4)` on frames `images` (RGB `(H, W, 3)`, pinhole: undistorted) with
-        joints `(F, J)`. Returns the pose and a record: frames, outline samples and how many found
-        an edge, the share of samples on an edge before / after, the frame-bootstrap 1-sigma,
-        whether the result was kept (the share must not drop), seconds."""
+        joints `(F, J)`, in `rounds` rounds with the search radius shrinking from `search_start_px`
+        (defaults: the config's). Returns the pose and a record:
+        frames, outline samples and how many found an edge, the share of samples on an edge before
+        / after, the frame- and link-bootstrap 1-sigma (when `uncertainty`), whether the result
+        was kept (with `require_gain` the share must not drop; else only enough edges are
+        needed), seconds."""
         t0 = time.perf_counter()
         c = self.cfg
+        rounds = c.rounds if rounds is None else rounds
+        start_px = c.search_start_px if search_start_px is None else search_start_px
         s = intr.width / REFERENCE_WIDTH_PX
         grads = [image_gradient(img, c.image_blur_px * s) for img in images]
         final_px = c.search_end_px * s
-        before = self.edge_share(T0, joints, grads, intr, final_px)
+        before = self.edge_share(T0, joints, grads, intr, final_px) if require_gain or uncertainty else float("nan")
         T = T0.copy()
         m = None
-        for k in range(c.rounds):
-            radius = (c.search_start_px + (c.search_end_px - c.search_start_px) * k / max(1, c.rounds - 1)) * s
+        for k in range(rounds):
+            radius = (start_px + (c.search_end_px - start_px) * k / max(1, rounds - 1)) * s
             m, _ = self._matches(T, joints, grads, intr, radius, c.sample_step_px * s, c.min_edge)
             if len(m.points) < 12:
                 break
             T = _solve(T, m, intr.K, c.loss_scale_px * s)
         after = self.edge_share(T, joints, grads, intr, final_px)
         record = {"frames": len(images), "edge_share_before": round(before, 4), "edge_share_after": round(after, 4), "points": int(len(m.points)) if m is not None else 0}
-        kept = m is not None and len(m.points) >= 12 and after >= before
+        kept = m is not None and len(m.points) >= 12 and (after >= before or not require_gain)
         record["kept"] = bool(kept)
-        if kept:
+        if kept and uncertainty:
             record.update(self._bootstrap(T, m, intr.K, c.loss_scale_px * s))
             for unit in ("translation_m", "rotation_deg"):
                 spread = [record[k] for k in (f"frame_bootstrap_std_{unit}", f"link_bootstrap_std_{unit}") if k in record]
@@ -286,13 +307,74 @@ def episode_frames(episode: Episode, frames: list[int]) -> list[np.ndarray]:
     return images
 
 
-def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineConfig | None = None) -> tuple[np.ndarray, dict]:
-    """Refine the episode pose `T0 (4, 4)` on its distinct configurations (see module doc)."""
+def _downscaled(intr: Intrinsics, images: list[np.ndarray], width_px: int) -> tuple[Intrinsics, list[np.ndarray]]:
+    """The camera and `images` downscaled (area averaging) to `width_px` wide; unchanged when
+    they are not wider."""
+    if width_px >= intr.width:
+        return intr, images
+    small = intr.resized(width_px, int(round(intr.height * width_px / intr.width)))
+    return small, [cv2.resize(img, (small.width, small.height), interpolation=cv2.INTER_AREA) for img in images]
+
+
+def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, keypoint_agreement: Callable[[np.ndarray], float]) -> tuple[np.ndarray, list[dict]]:
+    """Where to start the alignment: the keypoint estimate `T0 (4, 4)` or, when it is clearly
+    worse, one of its depth-scaled variants (`OutlineConfig.start_depth_scales`).
+
+    Each start is aligned briefly (`start_rounds`) on `images` / `joints (F, J)` (a few
+    configurations, downscaled to `start_width_px`). A start other than `T0` wins only when its outline lies on edges clearly
+    more often than `T0`'s (`start_min_edge_gain`) while it explains the detections about as
+    well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
+    `start_max_agreement_loss` less); among those, the highest edge share wins. Returns `T0`
+    when it wins, else the winner's briefly aligned pose, and one record per start."""
+    c = aligner.cfg
+    small, small_images = _downscaled(intr, images, c.start_width_px)
+    starts = [("keypoints", 1.0)] + [(f"depth x{f:g}", f) for f in c.start_depth_scales]
+    records, poses = [], []
+    for name, factor in starts:
+        T = T0.copy()
+        T[:3, 3] *= factor
+        Ta, rec = aligner.align(T, joints, small_images, small, rounds=c.start_rounds, uncertainty=False, require_gain=False)
+        poses.append(Ta)
+        records.append({"start": name, "depth_scale": factor, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False})
+    ref = records[0]
+    eligible = [k for k, r in enumerate(records[1:], 1) if r["edge_share"] >= ref["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
+    best = max(eligible, key=lambda k: records[k]["edge_share"]) if eligible else 0
+    records[best]["chosen"] = True
+    return (T0 if best == 0 else poses[best]), records
+
+
+def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineConfig | None = None, keypoint_agreement: Callable[[np.ndarray], float] | None = None) -> tuple[np.ndarray, dict]:
+    """Refine the episode pose `T0 (4, 4)` on its distinct configurations (see module doc).
+
+    With `keypoint_agreement` (pose -> share of the selected detections it reprojects near) and
+    `cfg.start_depth_scales`, the start is chosen first (`choose_start`); the record then lists
+    the starts under "starts"."""
     cfg = cfg or OutlineConfig()
+    t0 = time.perf_counter()
     frames = representative_frames(episode.joints, cfg.max_frames)
     aligner = OutlineAligner(robot, cfg)
     try:
-        T, record = aligner.align(T0, episode.joints[frames], episode_frames(episode, frames), episode.intrinsics)
+        starts = None
+        T_start = T0
+        if keypoint_agreement is not None and cfg.start_depth_scales:
+            few = representative_frames(episode.joints, cfg.start_frames)
+            T_start, starts = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few), episode.intrinsics, keypoint_agreement)
+        images = episode_frames(episode, frames)
+        if T_start is T0:
+            T, record = aligner.align(T0, episode.joints[frames], images, episode.intrinsics)
+        else:
+            # the winner was already aligned briefly: refine it on all configurations, in a
+            # narrower search
+            T, record = aligner.align(T_start, episode.joints[frames], images, episode.intrinsics, search_start_px=cfg.start_search_px, require_gain=False)
+        if starts is not None and not record["kept"] and T_start is not T0:
+            # too few edges near the chosen start over all configurations: fall back to the keypoint estimate
+            for r in starts:
+                r["chosen"] = r["depth_scale"] == 1.0
+            T, record = aligner.align(T0, episode.joints[frames], images, episode.intrinsics)
+        if starts is not None:
+            record["starts"] = starts
+            record["start"] = next(r["start"] for r in starts if r["chosen"])
+        record["seconds"] = round(time.perf_counter() - t0, 2)
     finally:
         aligner.close()
     return T, record
