@@ -3,7 +3,8 @@ keypoints are moved towards their link's mesh centroid by a factor `shrink` (1 =
 and the factor with the lowest median ADD. `--write` stores it beside the model
 (`MODEL.geometry.json`), where `ctrnetx calibrate` reads it (`CalibrationConfig.keypoint_shrink`).
 The best factor is used only when it differs from 1 by more than its spread over the episodes
-(1.48 MAD of each episode's best); otherwise 1 (no correction) is written.
+(1.48 MAD of each episode's best); otherwise 1 (no correction) is written. The factor is about the
+keypoints, so the poses here are the keypoint estimates (no outline alignment).
 
     python bench/keypoint_shrink.py DIR [DIR ...] [--model MODEL] [--cache CACHE] [--write]
 
@@ -57,7 +58,7 @@ def main() -> None:
         dream = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "dream").numpy()
         row = []
         for s in GRID:
-            cal = calibrate_from_detections(ep, robot, model.cfg.keypoint_set, list(model.cfg.part_names), det, CalibrationConfig(bootstrap=0, keypoint_shrink=s))
+            cal = calibrate_from_detections(ep, robot, model.cfg.keypoint_set, list(model.cfg.part_names), det, CalibrationConfig(bootstrap=0, keypoint_shrink=s, outline=False))
             row.append(float(np.mean([add_error(cal.T_cam_base, T_true, p) for p in dream])))
         table.append(row)
         print(f"{episode_name(path)} | " + " | ".join(f"{1000 * a:.1f}" for a in row))

@@ -63,7 +63,6 @@ class OutlineConfig:
     start_depth_scales: tuple[float, ...] = (0.7, 0.8, 0.9, 1.1, 1.25, 1.4)
     start_rounds: int = 6
     start_frames: int = 10
-    start_width_px: int = 160  # the brief alignments run on images downscaled to this width (cost)
     # another start replaces the keypoint estimate only with this much more of its outline on
     # edges (share) ... and no more than this much less keypoint agreement (share of inliers):
     # in clutter a wrong pose finds edges too, but it does not also explain the detections
@@ -307,33 +306,23 @@ def episode_frames(episode: Episode, frames: list[int]) -> list[np.ndarray]:
     return images
 
 
-def _downscaled(intr: Intrinsics, images: list[np.ndarray], width_px: int) -> tuple[Intrinsics, list[np.ndarray]]:
-    """The camera and `images` downscaled (area averaging) to `width_px` wide; unchanged when
-    they are not wider."""
-    if width_px >= intr.width:
-        return intr, images
-    small = intr.resized(width_px, int(round(intr.height * width_px / intr.width)))
-    return small, [cv2.resize(img, (small.width, small.height), interpolation=cv2.INTER_AREA) for img in images]
-
-
 def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, keypoint_agreement: Callable[[np.ndarray], float]) -> tuple[np.ndarray, list[dict]]:
     """Where to start the alignment: the keypoint estimate `T0 (4, 4)` or, when it is clearly
     worse, one of its depth-scaled variants (`OutlineConfig.start_depth_scales`).
 
     Each start is aligned briefly (`start_rounds`) on `images` / `joints (F, J)` (a few
-    configurations, downscaled to `start_width_px`). A start other than `T0` wins only when its outline lies on edges clearly
+    configurations). A start other than `T0` wins only when its outline lies on edges clearly
     more often than `T0`'s (`start_min_edge_gain`) while it explains the detections about as
     well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
     `start_max_agreement_loss` less); among those, the highest edge share wins. Returns `T0`
     when it wins, else the winner's briefly aligned pose, and one record per start."""
     c = aligner.cfg
-    small, small_images = _downscaled(intr, images, c.start_width_px)
     starts = [("keypoints", 1.0)] + [(f"depth x{f:g}", f) for f in c.start_depth_scales]
     records, poses = [], []
     for name, factor in starts:
         T = T0.copy()
         T[:3, 3] *= factor
-        Ta, rec = aligner.align(T, joints, small_images, small, rounds=c.start_rounds, uncertainty=False, require_gain=False)
+        Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
         poses.append(Ta)
         records.append({"start": name, "depth_scale": factor, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False})
     ref = records[0]
