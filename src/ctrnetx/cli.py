@@ -96,14 +96,15 @@ def calibrate_cmd(
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
     refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks (about 30 s per episode on 2 cores)."),
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
-    outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP (about 10 s on 2 cores)."),
+    outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP, from the better of several starts (about 20 s on 2 cores)."),
+    outline_starts: bool = typer.Option(True, help="batch: try depth-scaled copies of the keypoint estimate as starts for the outline alignment (about 8 s of it)."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
-    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline)
+    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline, outline_starts=outline_starts)
     model_path = str(model) if model else None
     if adapt:
         model_path = _adapt_to_episode(episode, out / "adapt", model, adapt_steps) or model_path
