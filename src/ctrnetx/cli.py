@@ -163,7 +163,7 @@ def _print_calibration(res: dict) -> None:
         chosen = next((r for r in o.get("starts", []) if r["chosen"]), None)
         if chosen is not None and chosen["depth_scale"] != 1.0:
             ref = o["starts"][0]
-            typer.echo(f"outline: started from the keypoint estimate with its depth {chosen['start'].split()[-1]} (briefly aligned, {100 * chosen['edge_share']:.0f} % of its outline on edges vs {100 * ref['edge_share']:.0f} %, "
+            typer.echo(f"outline: started from the keypoint estimate with its depth x{chosen['depth_scale']:g} (briefly aligned, {100 * chosen['edge_share']:.0f} % of its outline on edges vs {100 * ref['edge_share']:.0f} %, "
                        f"keypoint agreement {100 * chosen['keypoint_agreement']:.0f} % vs {100 * ref['keypoint_agreement']:.0f} %)")
         if o["kept"]:
             typer.echo(f"outline: {100 * o['edge_share_before']:.0f} % -> {100 * o['edge_share_after']:.0f} % of the rendered outline on image edges in {o['frames']} configurations; "

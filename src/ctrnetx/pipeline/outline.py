@@ -306,7 +306,7 @@ def episode_frames(episode: Episode, frames: list[int]) -> list[np.ndarray]:
     return images
 
 
-def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, keypoint_agreement: Callable[[np.ndarray], float]) -> tuple[np.ndarray, list[dict]]:
+def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, keypoint_agreement: Callable[[np.ndarray], float]) -> tuple[list[dict], np.ndarray]:
     """Where to start the alignment: the keypoint estimate `T0 (4, 4)` or, when it is clearly
     worse, one of its depth-scaled variants (`OutlineConfig.start_depth_scales`).
 
@@ -314,8 +314,10 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     configurations). A start other than `T0` wins only when its outline lies on edges clearly
     more often than `T0`'s (`start_min_edge_gain`) while it explains the detections about as
     well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
-    `start_max_agreement_loss` less); among those, the highest edge share wins. Returns `T0`
-    when it wins, else the winner's briefly aligned pose, and one record per start."""
+    `start_max_agreement_loss` less); among those, the highest edge share wins. Returns one
+    record per start (the keypoint estimate first; `chosen` marks the winner) and the winner's
+    briefly aligned pose (unused when the keypoint estimate wins: its full alignment starts
+    from `T0` itself)."""
     c = aligner.cfg
     starts = [("keypoints", 1.0)] + [(f"depth x{f:g}", f) for f in c.start_depth_scales]
     records, poses = [], []
@@ -329,7 +331,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     eligible = [k for k, r in enumerate(records[1:], 1) if r["edge_share"] >= ref["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
     best = max(eligible, key=lambda k: records[k]["edge_share"]) if eligible else 0
     records[best]["chosen"] = True
-    return (T0 if best == 0 else poses[best]), records
+    return records, poses[best]
 
 
 def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineConfig | None = None, keypoint_agreement: Callable[[np.ndarray], float] | None = None) -> tuple[np.ndarray, dict]:
@@ -344,21 +346,21 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     aligner = OutlineAligner(robot, cfg)
     try:
         starts = None
-        T_start = T0
+        other_start = False
         if keypoint_agreement is not None and cfg.start_depth_scales:
             few = representative_frames(episode.joints, cfg.start_frames)
-            T_start, starts = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few), episode.intrinsics, keypoint_agreement)
+            starts, T_start = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few), episode.intrinsics, keypoint_agreement)
+            other_start = not starts[0]["chosen"]
         images = episode_frames(episode, frames)
-        if T_start is T0:
-            T, record = aligner.align(T0, episode.joints[frames], images, episode.intrinsics)
-        else:
+        if other_start:
             # the winner was already aligned briefly: refine it on all configurations, in a
             # narrower search
             T, record = aligner.align(T_start, episode.joints[frames], images, episode.intrinsics, search_start_px=cfg.start_search_px, require_gain=False)
-        if starts is not None and not record["kept"] and T_start is not T0:
-            # too few edges near the chosen start over all configurations: fall back to the keypoint estimate
-            for r in starts:
-                r["chosen"] = r["depth_scale"] == 1.0
+        if not other_start or not record["kept"]:
+            if other_start:
+                # too few edges near the chosen start over all configurations: the keypoint estimate's turn
+                for r in starts:
+                    r["chosen"] = r is starts[0]
             T, record = aligner.align(T0, episode.joints[frames], images, episode.intrinsics)
         if starts is not None:
             record["starts"] = starts
