@@ -120,3 +120,41 @@ def test_a_good_keypoint_estimate_keeps_its_start(episode_dir, panda):
     _, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, rounds=8), _true_keypoint_agreement(panda, ep, T_true))
     assert record["start"] == "keypoints"
     assert record["starts"][0]["keypoint_agreement"] > max(r["keypoint_agreement"] for r in record["starts"] if r["depth_scale"] in (0.7, 1.4))
+
+
+def test_single_frames_are_pulled_off_their_biased_keypoints_by_their_outline(episode_dir, panda):
+    """Each frame's keypoints describe a pose 8 % too far (a biased detector); fitted on its
+    outline and those keypoints together, each frame's pose moves most of the way to the truth.
+    A frame without a pose stays without one."""
+    import torch
+
+    from ctrnetx.geometry.intrinsics import project_with_depth
+    from ctrnetx.pipeline.outline import align_frames
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T_bias = T_true.copy()
+    T_bias[:3, 3] *= 1.08
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "dense").numpy()
+    uv, z = project_with_depth(T_bias, ep.intrinsics.K, kp3d)
+    used = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < ep.intrinsics.width) & (uv[..., 1] >= 0) & (uv[..., 1] < ep.intrinsics.height)
+    T_frames = [T_bias.copy() for _ in range(len(ep))]
+    T_frames[1] = None
+    out, record = align_frames(ep, panda, T_frames, kp3d, uv, used, OutlineConfig())
+    assert out[1] is None and record["frames_with_pose"] == len(ep) - 1 == record["frames_refined"]
+    before = episode_errors(T_bias, T_true, panda, ep.joints[:1])["add_m"]
+    after = [episode_errors(T, T_true, panda, ep.joints[i:i + 1])["add_m"] for i, T in enumerate(out) if T is not None]
+    assert np.median(after) < 0.4 * before, (before, after)
+
+
+def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = _moved(T_true, 2.0, 0.04)
+    flat = np.full_like(episode_frames(ep, [0])[0], 128)
+    aligner = OutlineAligner(panda, OutlineConfig())
+    try:
+        T, refined = aligner.align_frame(T0, ep.joints[0], flat, ep.intrinsics, np.zeros((0, 3)), np.zeros((0, 2)))
+    finally:
+        aligner.close()
+    assert not refined and np.array_equal(T, T0)

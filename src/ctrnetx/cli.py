@@ -170,6 +170,9 @@ def _print_calibration(res: dict) -> None:
                        f"moved the keypoint estimate by {o['moved_translation_m'] * 1000:.1f} mm / {o['moved_rotation_deg']:.2f} deg ({o['seconds']:.1f} s)")
         else:
             typer.echo(f"outline: not used (the outline matched image edges no better than the keypoint estimate: {100 * o['edge_share_after']:.0f} % vs {100 * o['edge_share_before']:.0f} %)")
+    if "frame_outline" in res:
+        o = res["frame_outline"]
+        typer.echo(f"outline: refined {o['frames_refined']} of {o['frames_with_pose']} frame poses on their own outline and keypoints ({o['seconds']:.1f} s)")
     if "refine" in res:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")

@@ -45,8 +45,10 @@ class CalibrationConfig:
     bootstrap: int = 30
     batch_size: int = 8
     refine: bool = False  # render-and-compare refinement against the predicted masks (slow)
-    # batch mode: align the robot's rendered outline with image edges after the keypoint PnP
-    # (`pipeline.outline`); the tool's outline is left out unless outline_ignore_tool is false
+    # align the robot's rendered outline with image edges after the keypoint PnP
+    # (`pipeline.outline`): in batch mode the episode pose on all configurations, in single mode
+    # each frame's pose on its outline and keypoints together; the tool's outline is left out
+    # unless outline_ignore_tool is false
     outline: bool = True
     outline_rounds: int = 15
     outline_ignore_tool: bool = True
@@ -343,7 +345,7 @@ def calibrate_and_detections(episode: Episode, robot: Robot, model: KeypointNet,
     if classifier is not None and classifier.cfg.thresholds:
         by_part = dict(zip(classifier.cfg.part_names, classifier.cfg.thresholds))
         thresholds = [by_part.get(p, 0.0) for p in model.cfg.part_names]
-    cal = calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds)
+    cal = calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds, progress)
     if cfg.refine and cal.T_cam_base is not None:
         from ctrnetx.pipeline.refine import RefineConfig, refine_pose
 
@@ -353,10 +355,11 @@ def calibrate_and_detections(episode: Episode, robot: Robot, model: KeypointNet,
     return cal, det
 
 
-def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: CalibrationConfig, part_thresholds: list[float] | None = None) -> Calibration:
+def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: CalibrationConfig, part_thresholds: list[float] | None = None, progress: bool = False) -> Calibration:
     """The geometric half of `calibrate`: visibility decisions, PnP, re-selection, uncertainty.
 
-    `part_thresholds` (one per part) override `cfg.part_threshold` (CLIP adapters carry their own).
+    `part_thresholds` (one per part) override `cfg.part_threshold` (CLIP adapters carry their own);
+    `progress`: a progress bar for the per-frame outline alignment of single mode.
     """
     source, _ = parse_source(cfg.visibility)
     kps = robot.keypoint_set(keypoint_set)
@@ -406,6 +409,10 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 used[i][use] = r.inliers
             else:
                 reasons[i] = r.reason
+        if cfg.outline and any(T is not None for T in T_frames):
+            from ctrnetx.pipeline.outline import OutlineConfig, align_frames
+
+            T_frames, summary["frame_outline"] = align_frames(episode, robot, T_frames, kp3d, det.uv, used, OutlineConfig(ignore_tool=cfg.outline_ignore_tool), progress)
         good = [T for T in T_frames if T is not None]
         if good:
             T_final = combine_poses(good)

@@ -71,6 +71,15 @@ class OutlineConfig:
     # the full alignment from a winner other than the keypoint estimate starts from its briefly
     # aligned pose, with the search radius starting here instead of at search_start_px
     start_search_px: float = 6.0
+    # Single frames (`align_frames`): one configuration's outline alone does not hold a pose
+    # against clutter, so each frame's pose is fitted to its outline and its keypoints together,
+    # in frame_rounds rounds with the search radius shrinking from frame_search_start_px; each
+    # keypoint's reprojection counts frame_keypoint_weight times an outline point, its soft-L1
+    # scale is frame_keypoint_scale_px
+    frame_rounds: int = 8
+    frame_search_start_px: float = 15.0
+    frame_keypoint_weight: float = 1.0
+    frame_keypoint_scale_px: float = 3.0
 
 
 def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
@@ -190,6 +199,21 @@ def _solve(T: np.ndarray, m: _Matches, K: np.ndarray, scale_px: float, weights: 
     return _apply(least_squares(residual, np.zeros(6), loss="soft_l1", f_scale=scale_px, x_scale=np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])).x, T)
 
 
+def _solve_with_keypoints(T: np.ndarray, m: _Matches, K: np.ndarray, scale_px: float, points: np.ndarray, uv: np.ndarray, keypoint_scale_px: float, keypoint_weight: float) -> np.ndarray:
+    """The pose, from `T`, that minimises the robust normal distances of `m` together with the
+    robust reprojection errors of the keypoints `points (N, 3)` (base frame, m) against their
+    detections `uv (N, 2)` px; each residual is divided by its soft-L1 scale."""
+    kw = np.sqrt(keypoint_weight) / keypoint_scale_px
+
+    def residual(x):
+        Tx = _apply(x, T)
+        outline_uv, _ = project_with_depth(Tx, K, m.points)
+        keypoint_uv, _ = project_with_depth(Tx, K, points)
+        return np.concatenate([((outline_uv - m.targets) * m.normals).sum(1) / scale_px, kw * (keypoint_uv - uv).ravel()])
+
+    return _apply(least_squares(residual, np.zeros(6), loss="soft_l1", f_scale=1.0, x_scale=np.full(6, 0.01)).x, T)
+
+
 class OutlineAligner:
     """Renders the robot and matches its outline with image edges; one per robot (owns a renderer)."""
 
@@ -272,6 +296,27 @@ class OutlineAligner:
                     record[f"sigma_{unit}"] = float(c.sigma_scale * np.sqrt(np.sum(np.square(spread))))
         record["seconds"] = round(time.perf_counter() - t0, 2)
         return (T if kept else T0), record
+
+    def align_frame(self, T0: np.ndarray, q: np.ndarray, image: np.ndarray, intr: Intrinsics, points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Refine one frame's pose `T0 (4, 4)` on its outline and its keypoints together.
+
+        `q (J,)` joints, `image (H, W, 3)` RGB (pinhole: undistorted), `points (N, 3)` the
+        keypoints (base frame, m) the frame's PnP used and their detections `uv (N, 2)` px.
+        Returns the pose and whether it was refined (`T0` itself when fewer than 12 outline
+        points find an edge: the robot hardly shows)."""
+        c = self.cfg
+        s = intr.width / REFERENCE_WIDTH_PX
+        grad = [image_gradient(image, c.image_blur_px * s)]
+        T = T0.copy()
+        refined = False
+        for k in range(c.frame_rounds):
+            radius = (c.frame_search_start_px + (c.search_end_px - c.frame_search_start_px) * k / max(1, c.frame_rounds - 1)) * s
+            m, _ = self._matches(T, q[None], grad, intr, radius, c.sample_step_px * s, c.min_edge)
+            if len(m.points) < 12:
+                break
+            T = _solve_with_keypoints(T, m, intr.K, c.loss_scale_px * s, points, uv, c.frame_keypoint_scale_px * s, c.frame_keypoint_weight)
+            refined = True
+        return T, refined
 
     def _bootstrap(self, T: np.ndarray, m: _Matches, K: np.ndarray, scale_px: float) -> dict:
         """Spread (translation m, rotation deg) of the last solve when its correspondences are
@@ -369,3 +414,32 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     finally:
         aligner.close()
     return T, record
+
+
+def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | None], points: np.ndarray, uv: np.ndarray, used: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[np.ndarray | None], dict]:
+    """Single-frame mode: refine each frame's pose (`T_frames`, None where PnP gave none) on its
+    own outline and the keypoints its PnP used (`OutlineAligner.align_frame`).
+
+    `points (T, K, 3)` keypoints in the base frame (m), `uv (T, K, 2)` detections (px), `used
+    (T, K)` the PnP's inliers. Returns the poses and a record: frames refined, seconds."""
+    from tqdm import tqdm
+
+    cfg = cfg or OutlineConfig()
+    t0 = time.perf_counter()
+    out = list(T_frames)
+    todo = [i for i, T in enumerate(T_frames) if T is not None]
+    refined = 0
+    dist = episode.distortion
+    if dist is not None and np.any(dist != 0):
+        # the images are undistorted before their edges are used: so are the detections
+        K = episode.intrinsics.K
+        uv = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, dist, P=K).reshape(uv.shape)
+    aligner = OutlineAligner(robot, cfg)
+    try:
+        for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
+            image = episode_frames(episode, [i])[0]
+            out[i], ok = aligner.align_frame(T_frames[i], episode.joints[i], image, episode.intrinsics, points[i][used[i]], uv[i][used[i]])
+            refined += int(ok)
+    finally:
+        aligner.close()
+    return out, {"frames_refined": refined, "frames_with_pose": len(todo), "seconds": round(time.perf_counter() - t0, 2)}
