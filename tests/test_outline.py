@@ -124,8 +124,9 @@ def test_a_good_keypoint_estimate_keeps_its_start(episode_dir, panda):
 
 def test_single_frames_are_pulled_off_their_biased_keypoints_by_their_outline(episode_dir, panda):
     """Each frame's keypoints describe a pose 8 % too far (a biased detector); fitted on its
-    outline and those keypoints together, each frame's pose moves most of the way to the truth.
-    A frame without a pose stays without one."""
+    outline and those keypoints together, most frames' poses move most of the way to the truth,
+    and those that are kept put more of their outline on edges. A frame without a pose stays
+    without one."""
     import torch
 
     from ctrnetx.geometry.intrinsics import project_with_depth
@@ -141,7 +142,8 @@ def test_single_frames_are_pulled_off_their_biased_keypoints_by_their_outline(ep
     T_frames = [T_bias.copy() for _ in range(len(ep))]
     T_frames[1] = None
     out, record = align_frames(ep, panda, T_frames, kp3d, uv, used, OutlineConfig())
-    assert out[1] is None and record["frames_with_pose"] == len(ep) - 1 == record["frames_refined"]
+    assert out[1] is None and record["frames_with_pose"] == len(ep) - 1 and record["frames_kept"] >= 0.6 * record["frames_with_pose"]
+    assert record["edge_share_after"] >= record["edge_share_before"] + record["min_edge_gain"]
     before = episode_errors(T_bias, T_true, panda, ep.joints[:1])["add_m"]
     after = [episode_errors(T, T_true, panda, ep.joints[i:i + 1])["add_m"] for i, T in enumerate(out) if T is not None]
     assert np.median(after) < 0.4 * before, (before, after)
@@ -154,7 +156,7 @@ def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):
     flat = np.full_like(episode_frames(ep, [0])[0], 128)
     aligner = OutlineAligner(panda, OutlineConfig())
     try:
-        T, refined = aligner.align_frame(T0, ep.joints[0], flat, ep.intrinsics, np.zeros((0, 3)), np.zeros((0, 2)))
+        T, record = aligner.align_frame(T0, ep.joints[0], flat, ep.intrinsics, np.zeros((0, 3)), np.zeros((0, 2)))
     finally:
         aligner.close()
-    assert not refined and np.array_equal(T, T0)
+    assert not record["kept"] and np.array_equal(T, T0)

@@ -172,7 +172,8 @@ def _print_calibration(res: dict) -> None:
             typer.echo(f"outline: not used (the outline matched image edges no better than the keypoint estimate: {100 * o['edge_share_after']:.0f} % vs {100 * o['edge_share_before']:.0f} %)")
     if "frame_outline" in res:
         o = res["frame_outline"]
-        typer.echo(f"outline: refined {o['frames_refined']} of {o['frames_with_pose']} frame poses on their own outline and keypoints ({o['seconds']:.1f} s)")
+        typer.echo(f"outline: {o['frames_kept']} of {o['frames_with_pose']} frame poses refined on their own outline and keypoints "
+                   f"(kept where at least {100 * o['min_edge_gain']:.0f} % more of the outline lies on edges; {o['seconds']:.1f} s)")
     if "refine" in res:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")

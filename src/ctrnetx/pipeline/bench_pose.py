@@ -8,7 +8,10 @@ Sets (generated once into the cache folder, same seeds every time):
 Variants run on the same detections where they can:
 - `ctrnet-style`: soft-argmax decoding, single frame, no visibility (the CtRNet pipeline);
 - `ctrnetx-single`, `ctrnetx-batch`: DARK, part visibility, single frame or pooled (CtRNet-X);
+- `ctrnetx-single+outline`: ours in single mode, each frame's pose fitted to its outline and
+  keypoints together (the default of single mode);
 - `ctrnetx-batch+reselect`: ours, re-selecting keypoints from the first estimate;
+- `ctrnetx-batch+reselect+outline`: ours, then the outline alignment (the default of batch mode);
 - `oracle`: batch PnP on ground-truth 2D keypoints with 1.5 px noise (the floor of the method).
 """
 
@@ -41,8 +44,9 @@ from ctrnetx.pipeline.detect import Detections
 from ctrnetx.robot.spec import load_robot
 
 VARIANTS = {
-    "ctrnet-style": dict(decoder="soft_argmax", mode="single", visibility="none", reselect=False),
-    "ctrnetx-single": dict(decoder="dark", mode="single", visibility="builtin", reselect=False),
+    "ctrnet-style": dict(decoder="soft_argmax", mode="single", visibility="none", reselect=False, outline=False),
+    "ctrnetx-single": dict(decoder="dark", mode="single", visibility="builtin", reselect=False, outline=False),
+    "ctrnetx-single+outline": dict(decoder="dark", mode="single", visibility="builtin", reselect=False, outline=True),
     "ctrnetx-batch": dict(decoder="dark", mode="batch", visibility="builtin", reselect=False, outline=False),
     "ctrnetx-batch+reselect": dict(decoder="dark", mode="batch", visibility="builtin", reselect=True, outline=False),
     "ctrnetx-batch+reselect+outline": dict(decoder="dark", mode="batch", visibility="builtin", reselect=True, outline=True),

@@ -75,11 +75,14 @@ class OutlineConfig:
     # against clutter, so each frame's pose is fitted to its outline and its keypoints together,
     # in frame_rounds rounds with the search radius shrinking from frame_search_start_px; each
     # keypoint's reprojection counts frame_keypoint_weight times an outline point, its soft-L1
-    # scale is frame_keypoint_scale_px
+    # scale is frame_keypoint_scale_px. A wider first search (15 px) did better on synthetic
+    # tuning episodes and worse on real clutter (README, single frames). The fitted pose is kept
+    # only with at least frame_min_edge_gain more of its outline on edges than the PnP pose's
     frame_rounds: int = 8
-    frame_search_start_px: float = 15.0
+    frame_search_start_px: float = 8.0
     frame_keypoint_weight: float = 1.0
     frame_keypoint_scale_px: float = 3.0
+    frame_min_edge_gain: float = 0.02
 
 
 def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
@@ -297,26 +300,31 @@ class OutlineAligner:
         record["seconds"] = round(time.perf_counter() - t0, 2)
         return (T if kept else T0), record
 
-    def align_frame(self, T0: np.ndarray, q: np.ndarray, image: np.ndarray, intr: Intrinsics, points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, bool]:
+    def align_frame(self, T0: np.ndarray, q: np.ndarray, image: np.ndarray, intr: Intrinsics, points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, dict]:
         """Refine one frame's pose `T0 (4, 4)` on its outline and its keypoints together.
 
         `q (J,)` joints, `image (H, W, 3)` RGB (pinhole: undistorted), `points (N, 3)` the
         keypoints (base frame, m) the frame's PnP used and their detections `uv (N, 2)` px.
-        Returns the pose and whether it was refined (`T0` itself when fewer than 12 outline
-        points find an edge: the robot hardly shows)."""
+        Returns the pose and a record: the share of the outline on edges at `T0` and after,
+        and whether the fit was kept (at least `frame_min_edge_gain` more on edges; else, or
+        when fewer than 12 outline points find an edge, `T0` itself is returned)."""
         c = self.cfg
         s = intr.width / REFERENCE_WIDTH_PX
         grad = [image_gradient(image, c.image_blur_px * s)]
+        final_px = c.search_end_px * s
+        before = self.edge_share(T0, q[None], grad, intr, final_px)
         T = T0.copy()
-        refined = False
+        fitted = False
         for k in range(c.frame_rounds):
             radius = (c.frame_search_start_px + (c.search_end_px - c.frame_search_start_px) * k / max(1, c.frame_rounds - 1)) * s
             m, _ = self._matches(T, q[None], grad, intr, radius, c.sample_step_px * s, c.min_edge)
             if len(m.points) < 12:
                 break
             T = _solve_with_keypoints(T, m, intr.K, c.loss_scale_px * s, points, uv, c.frame_keypoint_scale_px * s, c.frame_keypoint_weight)
-            refined = True
-        return T, refined
+            fitted = True
+        after = self.edge_share(T, q[None], grad, intr, final_px) if fitted else before
+        kept = fitted and after >= before + c.frame_min_edge_gain
+        return (T if kept else T0), {"edge_share_before": before, "edge_share_after": after, "kept": kept}
 
     def _bootstrap(self, T: np.ndarray, m: _Matches, K: np.ndarray, scale_px: float) -> dict:
         """Spread (translation m, rotation deg) of the last solve when its correspondences are
@@ -421,25 +429,32 @@ def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | Non
     own outline and the keypoints its PnP used (`OutlineAligner.align_frame`).
 
     `points (T, K, 3)` keypoints in the base frame (m), `uv (T, K, 2)` detections (px), `used
-    (T, K)` the PnP's inliers. Returns the poses and a record: frames refined, seconds."""
+    (T, K)` the PnP's inliers. Returns the poses and a record: frames with a pose, frames whose
+    fit was kept, the median share of the outline on edges before / after (kept frames), seconds."""
     from tqdm import tqdm
 
     cfg = cfg or OutlineConfig()
     t0 = time.perf_counter()
     out = list(T_frames)
     todo = [i for i, T in enumerate(T_frames) if T is not None]
-    refined = 0
     dist = episode.distortion
     if dist is not None and np.any(dist != 0):
         # the images are undistorted before their edges are used: so are the detections
         K = episode.intrinsics.K
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, dist, P=K).reshape(uv.shape)
+    records = []
     aligner = OutlineAligner(robot, cfg)
     try:
         for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
             image = episode_frames(episode, [i])[0]
-            out[i], ok = aligner.align_frame(T_frames[i], episode.joints[i], image, episode.intrinsics, points[i][used[i]], uv[i][used[i]])
-            refined += int(ok)
+            out[i], rec = aligner.align_frame(T_frames[i], episode.joints[i], image, episode.intrinsics, points[i][used[i]], uv[i][used[i]])
+            records.append(rec)
     finally:
         aligner.close()
-    return out, {"frames_refined": refined, "frames_with_pose": len(todo), "seconds": round(time.perf_counter() - t0, 2)}
+    kept = [r for r in records if r["kept"]]
+    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain}
+    if kept:
+        summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
+        summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    return out, summary
