@@ -96,7 +96,7 @@ def calibrate_cmd(
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
     refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks (about 30 s per episode on 2 cores)."),
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
-    outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP, from the better of several starts (about 20 s on 2 cores)."),
+    outline: bool = typer.Option(True, help="Align the robot's rendered outline with image edges after the keypoint PnP. batch: the episode pose on all configurations, from the better of several starts (about 20 s on 2 cores); single: each frame's pose on its own outline and keypoints together (0.4 s per frame measured on 2 busy cores)."),
     outline_starts: bool = typer.Option(True, help="batch: try depth-scaled copies of the keypoint estimate as starts for the outline alignment (about 8 s of it)."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
@@ -198,7 +198,7 @@ def calibrate_all_cmd(
     address: Optional[str] = typer.Option(None, help="ray: join this cluster (e.g. auto or ray://HEAD:10001); without it a local Ray is started."),
     workers: Optional[int] = typer.Option(None, help="ray without --address: CPUs of the local Ray (default: all)."),
     threads: Optional[int] = typer.Option(None, help="CPU threads per episode (default: all locally, 1 per Ray task)."),
-    outline: bool = typer.Option(True, help="batch: align the robot's rendered outline with image edges after the keypoint PnP."),
+    outline: bool = typer.Option(True, help="Align the robot's rendered outline with image edges after the keypoint PnP (batch: the episode pose; single: each frame's pose)."),
 ) -> None:
     """Calibrate every episode under a folder; resumable, bad episodes are recorded, not fatal."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig
