@@ -12,6 +12,10 @@ or of occluders are outvoted). Only the normal direction is constrained (a point
 an edge costs nothing), so the solve needs outlines of several orientations: an episode provides
 them.
 
+In single-frame mode (`align_frames`) one configuration's outline is too little to hold a pose
+against clutter: each frame's pose is fitted to its outline and its own keypoints together, and
+kept only where clearly more of the outline then lies on edges.
+
 Everything is geometry and image gradients: nothing here was learnt, so it does not inherit the
 detector's sim-to-real gap. Pixel quantities are given at 320 px image width and scaled with the
 image.
