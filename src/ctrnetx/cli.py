@@ -96,7 +96,7 @@ def calibrate_cmd(
     video: bool = typer.Option(True, help="Write overlay.mp4 over all frames."),
     refine: bool = typer.Option(False, help="Refine the estimate by matching rendered silhouettes to the predicted masks (about 30 s per episode on 2 cores)."),
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
-    outline: bool = typer.Option(True, help="Align the robot's rendered outline with image edges after the keypoint PnP. batch: the episode pose on all configurations, from the better of several starts (about 20 s on 2 cores); single: each frame's pose on its own outline and keypoints together (0.4 s per frame measured on 2 busy cores)."),
+    outline: bool = typer.Option(True, help="Align the robot's rendered outline with image edges after the keypoint PnP. batch: the episode pose on all configurations, from the better of several starts (about 20 s on 2 cores); single: each frame's pose on its own outline and keypoints together (about 0.2 s per frame on 2 cores)."),
     outline_starts: bool = typer.Option(True, help="batch: try depth-scaled copies of the keypoint estimate as starts for the outline alignment (about 8 s of it)."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
