@@ -72,8 +72,8 @@ class OutlineConfig:
     # in clutter a wrong pose finds edges too, but it does not also explain the detections
     start_min_edge_gain: float = 0.02
     start_max_agreement_loss: float = 0.02
-    # the full alignment starts from the winner's briefly aligned pose, with the search radius
-    # starting here instead of at search_start_px
+    # the full alignment from a winner other than the keypoint estimate starts from its briefly
+    # aligned pose, with the search radius starting here instead of at search_start_px
     start_search_px: float = 6.0
     # Single frames (`align_frames`): one configuration's outline alone does not hold a pose
     # against clutter, so each frame's pose is fitted to its outline and its keypoints together,
@@ -373,7 +373,8 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
     `start_max_agreement_loss` less); among those, the highest edge share wins. Returns one
     record per start (the keypoint estimate first; `chosen` marks the winner) and the winner's
-    briefly aligned pose, where the full alignment starts."""
+    briefly aligned pose (unused when the keypoint estimate wins: its full alignment starts
+    from `T0` itself)."""
     c = aligner.cfg
     starts = [("keypoints", 1.0)] + [(f"depth x{f:g}", f) for f in c.start_depth_scales]
     records, poses = [], []
@@ -402,19 +403,19 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     aligner = OutlineAligner(robot, cfg)
     try:
         starts = None
+        other_start = False
         if keypoint_agreement is not None and cfg.start_depth_scales:
             few = representative_frames(episode.joints, cfg.start_frames)
             starts, T_start = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few), episode.intrinsics, keypoint_agreement)
+            other_start = not starts[0]["chosen"]
         images = episode_frames(episode, frames)
-        if starts is not None:
-            # the winner (the keypoint estimate too) was already aligned briefly: refine it on
-            # all configurations, in a narrower search. From the keypoint estimate itself the
-            # full alignment found a worse minimum on some episodes (README, where it starts)
+        if other_start:
+            # the winner was already aligned briefly: refine it on all configurations, in a
+            # narrower search
             T, record = aligner.align(T_start, episode.joints[frames], images, episode.intrinsics, search_start_px=cfg.start_search_px, require_gain=False)
-        if starts is None or not record["kept"]:
-            if starts is not None:
-                # too few edges near the chosen start over all configurations: the unaligned
-                # keypoint estimate's turn
+        if not other_start or not record["kept"]:
+            if other_start:
+                # too few edges near the chosen start over all configurations: the keypoint estimate's turn
                 for r in starts:
                     r["chosen"] = r is starts[0]
             T, record = aligner.align(T0, episode.joints[frames], images, episode.intrinsics)
