@@ -32,7 +32,7 @@ from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
 from ctrnetx.eval.metrics import add_error, pose_errors, summarize_add  # noqa: E402
 from ctrnetx.models.store import load_model  # noqa: E402
 from ctrnetx.overrides import apply_overrides, read_settings_file  # noqa: E402
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, resolve_config  # noqa: E402
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, combine_poses, resolve_config  # noqa: E402
 from ctrnetx.data.episode import find_episodes  # noqa: E402
 from ctrnetx.robot.spec import load_robot  # noqa: E402
 
@@ -68,9 +68,28 @@ def score_episode(path: str, model, model_path: str | None, cfg_batch: Calibrati
     single = calibrate_from_detections(ep, robot, kps.name, list(model.cfg.part_names), det, cfg_single)
     s_adds = [add_error(T, T_true, p) for T, p in zip(single.T_frames, dream)]
     row["single"] = summarize_add(s_adds)
+    row["single_verdicts"] = verdict_scores(np.asarray(s_adds), single.frame_verdicts)
+    row["single_verdicts"]["combined_add_m"] = float(np.mean([add_error(single.T_cam_base, T_true, p) for p in dream]))
+    posed = [T for T in single.T_frames if T is not None]
+    T_all = combine_poses(posed) if posed else None
+    row["single_verdicts"]["combined_all_add_m"] = float(np.mean([add_error(T_all, T_true, p) for p in dream]))
     row["detections_2d"] = detection_errors(robot, kps, ep, det, T_true, cfg_batch.confidence_threshold)
     row["seconds"] = time.perf_counter() - t0
     return row
+
+
+def verdict_scores(adds: np.ndarray, verdicts: list[dict | None], far_m: float = 0.1) -> dict:
+    """How the per-frame verdicts of single mode sort its frames: the share called doubtful, the
+    median ADD (m) of the usable and the doubtful ones, and the share of the frames more than
+    `far_m` off that are doubtful and of the others that are (frames without a pose left out)."""
+    posed = np.array([v is not None for v in verdicts])
+    doubt = np.array([v is not None and v["label"] == "doubtful" for v in verdicts])
+    far = posed & (adds > far_m)
+    near = posed & ~far
+    med = lambda m: float(np.median(adds[m])) if m.any() else float("nan")  # noqa: E731
+    share = lambda a, b: float(a[b].mean()) if b.any() else float("nan")  # noqa: E731
+    return {"frames_with_pose": int(posed.sum()), "doubtful_share": share(doubt, posed), "median_add_usable_m": med(posed & ~doubt), "median_add_doubtful_m": med(doubt),
+            "far_flagged": share(doubt, far), "near_flagged": share(doubt, near)}
 
 
 def _mm(x: float) -> str:
@@ -101,6 +120,17 @@ def print_tables(rows: list[dict]) -> None:
     for r in rows:
         d = r["detections_2d"]
         print(f"| {r['episode']} | {d['count']} | {d['median_px']:.1f} | {d['p90_px']:.1f} | {100 * d['under_3px']:.0f}% | " + " | ".join(f"{v['median_px']:.1f}" for v in d["parts"].values()) + " |")
+    print("\nsingle mode, per-frame verdicts (frames with a pose): share doubtful, median ADD of usable / doubtful frames, share of the frames > 100 mm off flagged and of the others, ADD of the episode pose pooled from the usable frames (from all frames with a pose):")
+    print("| episode | frames with a pose | doubtful | median ADD usable / doubtful mm | > 100 mm off flagged | others flagged | pooled pose ADD mm (all frames) |")
+    print("|---|---|---|---|---|---|---|")
+    pct = lambda x: f"{100 * x:.0f}%" if np.isfinite(x) else "-"  # noqa: E731
+    for r in rows:
+        v = r["single_verdicts"]
+        print(f"| {r['episode']} | {v['frames_with_pose']} | {pct(v['doubtful_share'])} | {_mm(v['median_add_usable_m'])} / {_mm(v['median_add_doubtful_m'])} | {pct(v['far_flagged'])} | {pct(v['near_flagged'])} | {_mm(v['combined_add_m'])} ({_mm(v['combined_all_add_m'])}) |")
+    if len(rows) > 1:
+        vs = [r["single_verdicts"] for r in rows]
+        m = lambda k: float(np.nanmedian([v[k] for v in vs]))  # noqa: E731
+        print(f"| **all {len(rows)}: median over episodes** | - | {pct(m('doubtful_share'))} | {_mm(m('median_add_usable_m'))} / {_mm(m('median_add_doubtful_m'))} | {pct(m('far_flagged'))} | {pct(m('near_flagged'))} | {_mm(m('combined_add_m'))} ({_mm(m('combined_all_add_m'))}) |")
     t = [r["detect_s"] for r in rows if r["detect_s"] is not None]
     print(f"\nbatch solve {np.mean([r['batch_solve_s'] for r in rows]):.2f} s per episode" + (f"; detection {np.mean(t):.1f} s per episode (not cached)" if t else ""))
 

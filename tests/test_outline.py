@@ -141,8 +141,9 @@ def test_single_frames_are_pulled_off_their_biased_keypoints_by_their_outline(ep
     used = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < ep.intrinsics.width) & (uv[..., 1] >= 0) & (uv[..., 1] < ep.intrinsics.height)
     T_frames = [T_bias.copy() for _ in range(len(ep))]
     T_frames[1] = None
-    out, record = align_frames(ep, panda, T_frames, kp3d, uv, used, OutlineConfig())
+    out, record, shares = align_frames(ep, panda, T_frames, kp3d, uv, used, OutlineConfig())
     assert out[1] is None and record["frames_with_pose"] == len(ep) - 1 and record["frames_kept"] >= 0.6 * record["frames_with_pose"]
+    assert shares[1] is None and all(0.0 <= s <= 1.0 for i, s in enumerate(shares) if i != 1)
     assert record["edge_share_after"] >= record["edge_share_before"] + record["min_edge_gain"]
     before = episode_errors(T_bias, T_true, panda, ep.joints[:1])["add_m"]
     after = [episode_errors(T, T_true, panda, ep.joints[i:i + 1])["add_m"] for i, T in enumerate(out) if T is not None]

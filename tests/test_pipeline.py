@@ -12,6 +12,7 @@ from ctrnetx.pipeline.calibrate import (
     CalibrationConfig,
     calibrate_from_detections,
     combine_poses,
+    frame_verdict,
 )
 from ctrnetx.pipeline.detect import Detections
 
@@ -64,6 +65,55 @@ def test_no_usable_keypoints_gives_a_reason(episode_dir, panda):
     assert cal.T_cam_base is None and "at least 4" in cal.summary["reason"]
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(mode="single"))
     assert cal.T_cam_base is None and all(f["T_cam_base"] is None and f["reason"] for f in cal.frame_records())
+
+
+def test_single_mode_flags_frames_on_weak_keypoints_and_pools_the_others(episode_dir, panda):
+    """Most frames rest on keypoints of low confidence, all shifted 40 px (a detector fooled the same
+    way in each): those frames are doubtful, and the episode pose of single mode pools the usable
+    frames only; pooling all would follow the shifted majority."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 0.3, 0.0)
+    weak = np.arange(len(ep)) < 7
+    det.uv[weak, :, 0] += 40.0
+    det.confidence[weak] = np.where(det.confidence[weak] > 0.5, 0.2, det.confidence[weak])
+    cfg = CalibrationConfig(mode="single", bootstrap=0, outline=False)
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    labels = [v["label"] for v in cal.frame_verdicts]
+    assert labels == ["doubtful"] * 7 + ["usable"] * (len(ep) - 7)
+    assert cal.summary["frame_verdicts"] == {"usable": len(ep) - 7, "doubtful": 7, "edge_share_measured": False}
+    assert cal.summary["combined_from"] == "usable frames"
+    assert "confidence" in cal.frame_records()[0]["verdict"]["reasons"][0]
+    assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["add_m"] < 0.01
+    assert episode_errors(combine_poses([T for T in cal.T_frames if T is not None]), T_true, panda, ep.joints)["add_m"] > 0.03
+
+
+def test_single_mode_overlays_draw_each_frames_own_pose_coloured_by_its_verdict(episode_dir, panda, tmp_path):
+    from ctrnetx.data.io import read_image
+    from ctrnetx.pipeline.overlay import DOUBTFUL_COLOR, OUTLINE_COLOR, write_overlays
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, _ = _oracle(ep, gt, panda, 0.3, 0.0)
+    det.confidence[0] = np.where(det.confidence[0] > 0.5, 0.2, det.confidence[0])  # frame 0: doubtful
+    det.confidence[1] = 0.0  # frame 1: no pose
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(mode="single", bootstrap=0, outline=False))
+    assert cal.frame_verdicts[0]["label"] == "doubtful" and cal.T_frames[1] is None and cal.frame_verdicts[2]["label"] == "usable"
+    out = write_overlays(ep, panda, cal, str(tmp_path), count=len(ep), video=False, progress=False)
+    has = lambda img, c: bool(np.all(img == np.array(c, dtype=img.dtype), axis=-1).any())  # noqa: E731
+    imgs = [read_image(p) for p in sorted(out["pngs"])[:3]]
+    assert has(imgs[0], DOUBTFUL_COLOR) and not has(imgs[0], OUTLINE_COLOR)
+    assert not has(imgs[1], DOUBTFUL_COLOR) and not has(imgs[1], OUTLINE_COLOR)
+    assert has(imgs[2], OUTLINE_COLOR) and not has(imgs[2], DOUBTFUL_COLOR)
+
+
+def test_frame_verdict_names_each_cue_below_its_threshold():
+    cfg = CalibrationConfig()
+    assert frame_verdict(0.5, 0.9, cfg) == {"label": "usable", "reasons": [], "confidence": 0.5, "edge_share": 0.9}
+    v = frame_verdict(0.5, 0.4, cfg)
+    assert v["label"] == "doubtful" and len(v["reasons"]) == 1 and "outline" in v["reasons"][0]
+    assert len(frame_verdict(0.1, 0.4, cfg)["reasons"]) == 2
+    assert "edge_share" not in frame_verdict(0.5, None, cfg)
 
 
 def test_combine_poses_ignores_an_outlier_frame():

@@ -174,6 +174,10 @@ def _print_calibration(res: dict) -> None:
         o = res["frame_outline"]
         typer.echo(f"outline: {o['frames_kept']} of {o['frames_with_pose']} frame poses refined on their own outline and keypoints "
                    f"(kept where at least {100 * o['min_edge_gain']:.0f} % more of the outline lies on edges; {o['seconds']:.1f} s)")
+    if "frame_verdicts" in res:
+        v = res["frame_verdicts"]
+        cues = "mean keypoint confidence and outline on edges" if v["edge_share_measured"] else "mean keypoint confidence (outline off)"
+        typer.echo(f"frames: {v['usable']} usable, {v['doubtful']} doubtful ({cues}; per frame in calibration.json); the episode pose is the mean of the {res['combined_from']}")
     if "refine" in res:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")

@@ -68,6 +68,11 @@ class CalibrationConfig:
     verdict_doubtful_m: float = 0.05
     verdict_doubtful_deg: float = 10.0
     verdict_min_frame_share: float = 0.3  # fewer frames with used keypoints than this share: doubtful
+    # single mode, per frame: "doubtful" when the keypoints its pose rests on have a lower mean
+    # confidence, or (with the outline) less of its rendered outline lies on image edges, else
+    # "usable"; chosen on the tuning episodes (seeds 6001 / 6002, model v9), docs/error_budget.md
+    frame_doubtful_confidence: float = 0.3
+    frame_doubtful_edge_share: float = 0.6
 
 
 @dataclass
@@ -78,7 +83,8 @@ class Calibration:
     the detections it rests on (`uv (T, K, 2)` px, `confidence (T, K)`); the visibility decision
     (`visibility.part_prob (T, P)`, `part_visible (T, P)`, `keypoint_ok (T, K)`: selected); `used
     (T, K)`: the keypoints the final pose rests on; single mode: `T_frames` (T,) per-frame poses or
-    None with `reasons`. `frame_records()` builds the per-frame JSON when it is written."""
+    None with `reasons`, and `frame_verdicts` (T,) (`frame_verdict`, None without a pose).
+    `frame_records()` builds the per-frame JSON when it is written."""
 
     T_cam_base: np.ndarray | None
     summary: dict
@@ -89,6 +95,7 @@ class Calibration:
     used: np.ndarray
     T_frames: list[np.ndarray | None] | None = None
     reasons: list[str | None] | None = None
+    frame_verdicts: list[dict | None] | None = None
 
     def frame_records(self) -> list[dict]:
         """One JSON record per frame: image, keypoints, confidences, part visibility, which
@@ -108,6 +115,8 @@ class Calibration:
                 rec["T_cam_base"] = self.T_frames[i].tolist() if self.T_frames[i] is not None else None
                 if self.T_frames[i] is None:
                     rec["reason"] = self.reasons[i]
+                elif self.frame_verdicts is not None and self.frame_verdicts[i] is not None:
+                    rec["verdict"] = self.frame_verdicts[i]
             records.append(rec)
         return records
 
@@ -305,6 +314,23 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     return {"label": label, "reasons": reasons}
 
 
+def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationConfig) -> dict:
+    """A single frame's pose: `{"label": "usable" | "doubtful", "reasons": [...], ...}` from the
+    mean confidence of the keypoints it rests on and the share of its rendered outline on image
+    edges (None: not measured, the outline is off). On the tuning episodes the two flag 82 % of
+    the frames more than 100 mm off and 8 % of the others; there is no "good": among the frames
+    that pass, neither cue separates the precise from the rest."""
+    reasons = []
+    if confidence < cfg.frame_doubtful_confidence:
+        reasons.append(f"the keypoints it rests on have a mean confidence of {confidence:.2f} (doubtful below {cfg.frame_doubtful_confidence:g})")
+    if edge_share is not None and edge_share < cfg.frame_doubtful_edge_share:
+        reasons.append(f"{100 * edge_share:.0f} % of the robot's rendered outline lies on image edges (doubtful below {100 * cfg.frame_doubtful_edge_share:.0f} %)")
+    record = {"label": "doubtful" if reasons else "usable", "reasons": reasons, "confidence": round(float(confidence), 4)}
+    if edge_share is not None:
+        record["edge_share"] = round(float(edge_share), 4)
+    return record
+
+
 def resolve_config(cfg: CalibrationConfig, model: KeypointNet) -> CalibrationConfig:
     """`cfg` with the settings left to the model (`keypoint_shrink=None`) filled in from the
     model's measured geometry (`load_model` attaches it), 1.0 when it has none."""
@@ -374,6 +400,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     vis = decide(source, part_names, det.part_prob, list(kps.parts), det.confidence, thr_parts, cfg.confidence_threshold)
     T_frames: list[np.ndarray | None] = [None] * len(episode)
     reasons: list[str | None] = [None] * len(episode)
+    frame_verdicts: list[dict | None] | None = None
     used = np.zeros_like(vis.keypoint_ok)
     summary: dict = {"mode": cfg.mode, "visibility": cfg.visibility, "decoder": cfg.decoder, "keypoint_shrink": shrink}
     T_final: np.ndarray | None = None
@@ -409,11 +436,18 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 used[i][use] = r.inliers
             else:
                 reasons[i] = r.reason
+        shares: list[float | None] = [None] * len(episode)
         if cfg.outline and any(T is not None for T in T_frames):
             from ctrnetx.pipeline.outline import OutlineConfig, align_frames
 
-            T_frames, summary["frame_outline"] = align_frames(episode, robot, T_frames, kp3d, det.uv, used, OutlineConfig(ignore_tool=cfg.outline_ignore_tool), progress)
-        good = [T for T in T_frames if T is not None]
+            T_frames, summary["frame_outline"], shares = align_frames(episode, robot, T_frames, kp3d, det.uv, used, OutlineConfig(ignore_tool=cfg.outline_ignore_tool), progress)
+        frame_verdicts = [frame_verdict(float(det.confidence[i][used[i]].mean()), shares[i], cfg) if T is not None else None for i, T in enumerate(T_frames)]
+        labels = [v["label"] for v in frame_verdicts if v is not None]
+        summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline)}
+        posed = [T for T in T_frames if T is not None]
+        usable = [T for T, v in zip(T_frames, frame_verdicts) if v is not None and v["label"] == "usable"]
+        good = usable or posed  # the episode estimate: the usable frames' poses, else all
+        summary["combined_from"] = "usable frames" if usable else "all frames with a pose"
         if good:
             T_final = combine_poses(good)
             t = np.stack([T[:3, 3] for T in good])
@@ -434,7 +468,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["keypoint_set"] = kps.name
     summary["keypoint_names"] = list(kps.names)
     single = cfg.mode == "single"
-    return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None)
+    return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts if single else None)
 
 
 def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, keypoint_agreement=None) -> np.ndarray:

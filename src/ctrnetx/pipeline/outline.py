@@ -428,13 +428,14 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     return T, record
 
 
-def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | None], points: np.ndarray, uv: np.ndarray, used: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[np.ndarray | None], dict]:
+def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | None], points: np.ndarray, uv: np.ndarray, used: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[np.ndarray | None], dict, list[float | None]]:
     """Single-frame mode: refine each frame's pose (`T_frames`, None where PnP gave none) on its
     own outline and the keypoints its PnP used (`OutlineAligner.align_frame`).
 
     `points (T, K, 3)` keypoints in the base frame (m), `uv (T, K, 2)` detections (px), `used
-    (T, K)` the PnP's inliers. Returns the poses and a record: frames with a pose, frames whose
-    fit was kept, the median share of the outline on edges before / after (kept frames), seconds."""
+    (T, K)` the PnP's inliers. Returns the poses, a record (frames with a pose, frames whose fit
+    was kept, the median share of the outline on edges before / after (kept frames), seconds) and
+    each frame's share of the outline on edges at its returned pose (None without a pose)."""
     from tqdm import tqdm
 
     cfg = cfg or OutlineConfig()
@@ -447,11 +448,13 @@ def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | Non
         K = episode.intrinsics.K
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, dist, P=K).reshape(uv.shape)
     records = []
+    shares: list[float | None] = [None] * len(T_frames)
     aligner = OutlineAligner(robot, cfg)
     try:
         for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
             image = episode_frames(episode, [i])[0]
             out[i], rec = aligner.align_frame(T_frames[i], episode.joints[i], image, episode.intrinsics, points[i][used[i]], uv[i][used[i]])
+            shares[i] = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
             records.append(rec)
     finally:
         aligner.close()
@@ -461,4 +464,4 @@ def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | Non
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
-    return out, summary
+    return out, summary, shares

@@ -25,8 +25,16 @@ def render_robot_mask(renderer: SyntheticRenderer, robot: Robot, q: np.ndarray, 
     return renderer.render(intr, T_cam_base, rgb=False).seg >= 0
 
 
-def overlay_frame(img: np.ndarray, mask: np.ndarray, uv: np.ndarray, used: np.ndarray, proj: np.ndarray, colors, label: str) -> np.ndarray:
-    out = draw_mask_outline(img, mask, (0, 255, 0), 2, fill_alpha=0.25)
+OUTLINE_COLOR = (0, 255, 0)
+DOUBTFUL_COLOR = (255, 60, 0)  # single mode: a frame pose whose verdict is doubtful
+
+
+def overlay_frame(img: np.ndarray, mask: np.ndarray | None, uv: np.ndarray, used: np.ndarray, proj: np.ndarray | None, colors, label: str, outline_color=OUTLINE_COLOR) -> np.ndarray:
+    """One overlay: the robot's silhouette `mask (H, W)` outlined (None: no pose, none drawn), the
+    detections `uv (K, 2)` (filled where `used`), the projections `proj (K, 2)` as crosses, a label."""
+    out = draw_mask_outline(img, mask, outline_color, 2, fill_alpha=0.25) if mask is not None else img.copy()
+    if proj is None:
+        proj = np.zeros((0, 2))
     out = draw_keypoints(out, uv, colors, hollow=~used, radius=3)
     for u, v in proj:
         if np.isfinite(u) and np.isfinite(v):
@@ -35,7 +43,11 @@ def overlay_frame(img: np.ndarray, mask: np.ndarray, uv: np.ndarray, used: np.nd
 
 
 def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int = 12, video: bool = True, progress: bool = True) -> dict:
-    """Write `overlays/NNNNN.png` for `count` evenly spaced frames and `overlay.mp4` for all frames."""
+    """Write `overlays/NNNNN.png` for `count` evenly spaced frames and `overlay.mp4` for all frames.
+
+    Batch mode draws the episode pose on every frame. Single mode draws each frame's own pose,
+    outlined green when its verdict is usable and red when doubtful; a frame without one gets no
+    outline and the reason in its label."""
     if robot.urdf.source_path is None:
         return {"pngs": [], "skipped": f"robot '{robot.name}' was not loaded from a URDF file, so its meshes cannot be rendered"}
     T = cal.T_cam_base
@@ -53,12 +65,21 @@ def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int
     writer, tmp_video, pngs = None, os.path.join(out_dir, "overlay.tmp.mp4"), []
     for i in tqdm(frames, desc="overlays", unit="frame", disable=None if progress else True):
         img = read_image(episode.image_path(i))
-        mask = render_robot_mask(renderer, robot, episode.joints[i], intr, T)
-        proj, _ = project_with_depth(T, intr.K, kp3d[i], episode.distortion)
+        T_i, color, note = T, OUTLINE_COLOR, ""
+        if cal.T_frames is not None:
+            T_i = cal.T_frames[i]
+            verdict = (cal.frame_verdicts or [None] * n)[i]
+            if T_i is None:
+                note = f"; no pose: {cal.reasons[i]}"
+            elif verdict is not None:
+                note = f"; frame pose {verdict['label']}"
+                color = DOUBTFUL_COLOR if verdict["label"] == "doubtful" else OUTLINE_COLOR
+        mask = render_robot_mask(renderer, robot, episode.joints[i], intr, T_i) if T_i is not None else None
+        proj = project_with_depth(T_i, intr.K, kp3d[i], episode.distortion)[0] if T_i is not None else None
         used = cal.used[i]
         vis = [p for j, p in enumerate(cal.visibility.part_names) if cal.visibility.part_visible[i, j]]
-        label = f"{cal.image_names[i]}: {used.sum()}/{len(used)} keypoints used; parts seen: {' '.join(vis) if vis else 'none'}"
-        out = overlay_frame(img, mask, cal.uv[i], used, proj, colors, label)
+        label = f"{cal.image_names[i]}: {used.sum()}/{len(used)} keypoints used; parts seen: {' '.join(vis) if vis else 'none'}{note}"
+        out = overlay_frame(img, mask, cal.uv[i], used, proj, colors, label, color)
         if i in pick:
             path = os.path.join(out_dir, "overlays", f"{i:05d}.png")
             write_image(path, out)
