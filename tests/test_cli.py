@@ -221,6 +221,19 @@ def test_calibrate_says_where_results_went_and_replaces_stale_overlays(good_epis
     assert outline["start"] in [s["start"] for s in starts] and all(0 <= s["keypoint_agreement"] <= 1 for s in starts)
 
 
+def test_single_mode_prints_and_writes_a_verdict_per_frame(good_episode, tmp_path):
+    out = tmp_path / "single"
+    r = run_cli("calibrate", good_episode, "--out", str(out), "--mode", "single", "--no-video", "--overlays", "1")
+    assert r.returncode == 0, r.stderr
+    with open(out / "calibration.json") as f:
+        res = json.load(f)
+    counts = res["frame_verdicts"]
+    posed = [fr for fr in res["frames"] if fr["T_cam_base"] is not None]
+    assert counts["usable"] + counts["doubtful"] == len(posed) > 0
+    assert all(fr["verdict"]["label"] in ("usable", "doubtful") and "edge_share" in fr["verdict"] for fr in posed)
+    assert f"frames: {counts['usable']} usable, {counts['doubtful']} doubtful" in r.stdout
+
+
 def test_calibrate_on_a_dataset_root_says_it_holds_episodes(good_episode, tmp_path):
     root = os.path.dirname(os.path.dirname(good_episode))
     _assert_one_line_error(run_cli("calibrate", root, "--out", str(tmp_path / "o")), "holds 1", "episode_00000")
