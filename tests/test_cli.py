@@ -176,7 +176,11 @@ def test_calibrate_all_records_failures_and_resumes(good_episode, tmp_path, rand
     r = run_cli("calibrate-all", str(root), "--out", str(out), "--model", random_model, "--mode", "single")
     assert r.returncode == 0 and "calibrated again" in r.stdout
     with open(out / "a" / "calibration.json") as f:
-        assert json.load(f)["mode"] == "single"
+        res = json.load(f)
+    assert res["mode"] == "single"
+    with open(out / "summary.csv") as f:
+        row = {r["episode"]: r for r in csv.DictReader(f)}["a"]
+    assert row["frames_doubtful"] == (str(res["frame_verdicts"]["doubtful"]) if "frame_verdicts" in res else "")
 
 
 def test_demo_runs_end_to_end_with_the_shipped_model(tmp_path):

@@ -26,7 +26,7 @@ from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate, calibration
 from ctrnetx.pipeline.engines import map_tasks
 from ctrnetx.robot.spec import load_robot
 
-SUMMARY_FIELDS = ["episode", "status", "reason", "verdict", "frames_total", "frames_used", "keypoints_used", "reprojection_px", "T_cam_base"]
+SUMMARY_FIELDS = ["episode", "status", "reason", "verdict", "frames_total", "frames_used", "frames_doubtful", "keypoints_used", "reprojection_px", "T_cam_base"]
 
 
 def run_key(cfg: CalibrationConfig, model_path: str | None) -> str:
@@ -157,6 +157,7 @@ def _row(rel: str, res: dict) -> dict:
         "verdict": res.get("verdict", {}).get("label", ""),
         "frames_total": res.get("frames_total"),
         "frames_used": res.get("frames_used"),
+        "frames_doubtful": res["frame_verdicts"]["doubtful"] if "frame_verdicts" in res else "",  # single mode
         "keypoints_used": res.get("keypoints_used"),
         "reprojection_px": f"{res['reprojection_error_px']['mean']:.3f}" if "reprojection_error_px" in res else "",
         "T_cam_base": json.dumps(np.round(np.asarray(T), 6).tolist()) if T is not None else "",
