@@ -317,9 +317,9 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
 def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationConfig) -> dict:
     """A single frame's pose: `{"label": "usable" | "doubtful", "reasons": [...], ...}` from the
     mean confidence of the keypoints it rests on and the share of its rendered outline on image
-    edges (None: not measured, the outline is off). On the tuning episodes the two flag 82 % of
-    the frames more than 100 mm off and 8 % of the others; there is no "good": among the frames
-    that pass, neither cue separates the precise from the rest."""
+    edges (None: not measured, the outline is off). On the tuning episodes the two flag 77 % of
+    the frames more than 100 mm off and 11 % of the others (`bench/frame_verdicts.py`); there is
+    no "good": among the frames that pass, neither cue separates the precise from the rest."""
     reasons = []
     if confidence < cfg.frame_doubtful_confidence:
         reasons.append(f"the keypoints it rests on have a mean confidence of {confidence:.2f} (doubtful below {cfg.frame_doubtful_confidence:g})")
