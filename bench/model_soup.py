@@ -14,7 +14,7 @@ import argparse
 import torch
 from safetensors.torch import load_file
 
-from ctrnetx.models.store import load_model, save_model
+from ctrnetx.models.store import load_model, model_metadata, save_model
 
 
 def main() -> None:
@@ -30,7 +30,8 @@ def main() -> None:
         raise SystemExit("error: the models have different tensors; a soup needs one architecture")
     soup = {k: (sum(s[k].double() for s in states) / len(states)).to(v.dtype) if v.is_floating_point() else v for k, v in states[0].items()}
     model.load_state_dict(soup)
-    save_model(model, args.out)
+    # provenance: the files averaged and the training step each was saved at
+    save_model(model, args.out, {"soup_of": list(args.models), "step": [model_metadata(p).get("step") for p in args.models]})
     print(f"wrote {args.out}: the mean of {len(states)} models")
 
 

@@ -112,3 +112,16 @@ def test_ransac_failure_is_flagged():
     assert good.ok and good.extras["ransac_fallback"] is False
     noisy = solve_pnp(obj, img + rng.normal(0, 40, img.shape), K, reprojection_threshold_px=0.01)
     assert noisy.extras.get("ransac_fallback") is True or not noisy.ok
+
+
+def test_points_repeated_in_clusters_give_a_reason_not_an_opencv_assertion():
+    """Three distinct points, each seen in seven frames (a link's keypoints in one joint
+    configuration, pulled onto its centroid): OpenCV's SQPnP asserts on such a set; solve_pnp
+    answers with a reason instead."""
+    rng = np.random.default_rng(0)
+    obj = np.tile(np.array([[-0.0328, -0.0091, 0.0472], [-0.0258, 0.0067, 0.0475], [-0.0228, -0.004, 0.0493]]), (7, 1))
+    p = obj + [0, 0, 1.0]
+    uv = p[:, :2] / p[:, 2:] * 500 + [320, 240] + rng.normal(0, 2, (21, 2))
+    for ransac in (True, False):
+        r = solve_pnp(obj, uv, K, ransac=ransac, reprojection_threshold_px=16.0)
+        assert not r.ok and r.reason

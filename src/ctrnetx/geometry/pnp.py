@@ -47,9 +47,13 @@ def _to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 
 
 def degeneracy(object_points: np.ndarray) -> str | None:
-    """Why these 3D points cannot fix a pose (fewer than 4, or nearly collinear), else None."""
+    """Why these 3D points cannot fix a pose (fewer than 4, fewer than 4 distinct positions, or
+    nearly collinear), else None."""
     if len(object_points) < MIN_POINTS:
         return f"only {len(object_points)} usable keypoint(s); PnP needs at least {MIN_POINTS}"
+    distinct = len(np.unique(np.round(np.asarray(object_points, dtype=np.float64) / 1e-6), axis=0))  # 1 micrometre
+    if distinct < MIN_POINTS:
+        return f"the usable keypoints sit at only {distinct} distinct 3D positions (the same points in frames of one joint configuration); PnP needs at least {MIN_POINTS}"
     centred = object_points - object_points.mean(0)
     s = np.linalg.svd(centred, compute_uv=False)
     if s[0] < 1e-6 or s[1] / s[0] < 1e-3:
@@ -169,14 +173,23 @@ def _initial_pose(o, i2, K, dist_cv, ransac: bool, thr_px: float, iterations: in
     """`(rvec, tvec, inliers (N,), ransac_fallback)` from RANSAC SQPnP, or from SQPnP on all points
     when RANSAC is off, has too few points or finds no consensus; None when both fail."""
     tried = ransac and len(o) > MIN_POINTS + 1
+    # OpenCV's SQPnP asserts on (nearly) degenerate point sets, which RANSAC's minimal samples
+    # can be even when the whole set is not (points repeated or on a line): that counts as no
+    # consensus, and a degenerate whole set as no pose
     if tried:
         cv2.setRNGSeed(seed)
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(o, i2, K, dist_cv, iterationsCount=iterations, reprojectionError=thr_px, confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+        try:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(o, i2, K, dist_cv, iterationsCount=iterations, reprojectionError=thr_px, confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:
+            ok, inl = False, None
         if ok and inl is not None and len(inl) >= MIN_POINTS:
             sel = np.zeros(len(o), dtype=bool)
             sel[inl.reshape(-1)] = True
             return rvec, tvec, sel, False
-    ok, rvec, tvec = cv2.solvePnP(o, i2, K, dist_cv, flags=cv2.SOLVEPNP_SQPNP)
+    try:
+        ok, rvec, tvec = cv2.solvePnP(o, i2, K, dist_cv, flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        return None
     if not ok:
         return None
     return rvec, tvec, np.ones(len(o), dtype=bool), tried
