@@ -468,7 +468,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["keypoint_set"] = kps.name
     summary["keypoint_names"] = list(kps.names)
     single = cfg.mode == "single"
-    return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts if single else None)
+    return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts)
 
 
 def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, keypoint_agreement=None) -> np.ndarray:

@@ -68,7 +68,7 @@ def write_overlays(episode: Episode, robot: Robot, cal, out_dir: str, count: int
         T_i, color, note = T, OUTLINE_COLOR, ""
         if cal.T_frames is not None:
             T_i = cal.T_frames[i]
-            verdict = (cal.frame_verdicts or [None] * n)[i]
+            verdict = cal.frame_verdicts[i] if cal.frame_verdicts else None
             if T_i is None:
                 note = f"; no pose: {cal.reasons[i]}"
             elif verdict is not None:
