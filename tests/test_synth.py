@@ -328,6 +328,30 @@ def test_partial_view_camera_is_never_a_rejected_one(panda, monkeypatch):
         camera_partial(pts, intr, np.random.default_rng(0))
 
 
+def test_partial_close_ups_aim_at_the_tool_and_leave_default_views_alone(panda):
+    from ctrnetx.data.scenes import camera_partial
+    from ctrnetx.geometry.intrinsics import Intrinsics
+    from ctrnetx.render.randomize import CameraConfig
+
+    intr = Intrinsics(200.0, 200.0, 159.5, 119.5, 320, 240)
+    pts = panda.forward_kinematics(torch.zeros(1, panda.num_joints, dtype=torch.float64))[0, :, :3, 3].numpy()
+    tool = pts[panda.link_index("panda_link8")]
+    close = CameraConfig(p_partial_aim_tool=1.0, partial_tool_distance_m=(0.25, 0.5))
+    for seed in range(10):
+        T = camera_partial(pts, intr, np.random.default_rng(seed), close, tool)
+        eye = -T[:3, :3].T @ T[:3, 3]
+        tool_cam = T[:3, :3] @ tool + T[:3, 3]
+        # in front of the camera, near the optical axis, from the close-up range (+ aim noise)
+        assert 0.15 < tool_cam[2] < 0.6
+        assert np.linalg.norm(tool_cam[:2]) < 0.2 * tool_cam[2] + 0.12
+        assert np.linalg.norm(pts - eye, axis=1).min() >= 0.2
+    # without close-ups a config gives exactly the views of the default (same seed, same camera)
+    for seed in range(5):
+        a = camera_partial(pts, intr, np.random.default_rng(seed))
+        b = camera_partial(pts, intr, np.random.default_rng(seed), CameraConfig(), tool)
+        np.testing.assert_array_equal(a, b)
+
+
 def test_joint_sampler_never_returns_an_implausible_draw(panda):
     from ctrnetx.data.scenes import JointSamplingConfig, _plausible, sample_joints
 

@@ -162,21 +162,32 @@ def camera_full(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Gener
     raise RuntimeError("camera_full found no camera pose that sees every robot point")
 
 
-def camera_partial(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Generator) -> np.ndarray:
+def camera_partial(robot_points: np.ndarray, intr: Intrinsics, rng: np.random.Generator, cfg: CameraConfig | None = None, tool_point: np.ndarray | None = None) -> np.ndarray:
     """A close camera aimed at the workspace, as in manipulation datasets: parts leave the frame.
 
-    Aims at a random robot point, the gripper region or the table in front of the robot; a few
-    views see no robot at all.
+    `robot_points (N, 3)` link origins (base frame, m); `tool_point (3,)` where the tool is
+    mounted (default: the last robot point). With probability `cfg.p_partial_aim_tool` the
+    camera aims at the tool from `cfg.partial_tool_distance_m`
+    (a close-up of the hand); otherwise at a random robot point, the table in front of the robot
+    or, rarely, anywhere near the robot (a few views see no robot at all), from
+    `cfg.partial_distance_m`.
     """
+    cfg = cfg or CameraConfig()
     for _ in range(60):
-        r = rng.random()
-        if r < 0.45:
-            target = robot_points[rng.integers(len(robot_points))] + rng.normal(0, 0.08, 3)
-        elif r < 0.9:
-            target = np.array([rng.uniform(0.25, 0.85), rng.uniform(-0.5, 0.5), rng.uniform(-0.05, 0.35)])
+        distance = cfg.partial_distance_m
+        # (no extra draw without close-ups: the same seed gives the same views as before)
+        if cfg.p_partial_aim_tool > 0 and rng.random() < cfg.p_partial_aim_tool:
+            target = (robot_points[-1] if tool_point is None else tool_point) + rng.normal(0, 0.04, 3)
+            distance = cfg.partial_tool_distance_m
         else:
-            target = robot_points.mean(0) + rng.normal(0, 0.5, 3)
-        dist = rng.uniform(0.35, 1.2)
+            r = rng.random()
+            if r < 0.45:
+                target = robot_points[rng.integers(len(robot_points))] + rng.normal(0, 0.08, 3)
+            elif r < 0.9:
+                target = np.array([rng.uniform(0.25, 0.85), rng.uniform(-0.5, 0.5), rng.uniform(-0.05, 0.35)])
+            else:
+                target = robot_points.mean(0) + rng.normal(0, 0.5, 3)
+        dist = rng.uniform(*distance)
         az = rng.uniform(-np.pi, np.pi)
         el = np.radians(rng.uniform(5, 75))
         eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])

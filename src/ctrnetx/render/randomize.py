@@ -75,6 +75,12 @@ class CameraConfig:
     hfov_deg: Range = (45.0, 95.0)
     aspect_jitter: float = 0.01  # fy / fx - 1
     principal_jitter: float = 0.04  # fraction of the image size
+    # partial views (`scenes.camera_partial`): distance from the camera to the point it aims at (m)
+    partial_distance_m: Range = (0.35, 1.2)
+    # share of partial views aimed at the tool's end, from partial_tool_distance_m: the hand fills
+    # the image and the base is small or gone, as with a camera close to the work
+    p_partial_aim_tool: float = 0.0
+    partial_tool_distance_m: Range = (0.25, 0.5)
 
 
 @dataclass
