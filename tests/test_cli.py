@@ -222,7 +222,7 @@ def test_calibrate_says_where_results_went_and_replaces_stale_overlays(good_epis
     # the starts the outline alignment chose between, the keypoint estimate first, one chosen
     starts = outline["starts"]
     assert starts[0]["start"] == "keypoints" and [s["chosen"] for s in starts].count(True) == 1
-    assert outline["start"] in [s["start"] for s in starts] and all(0 <= s["keypoint_agreement"] <= 1 for s in starts)
+    assert outline["start"] in [s["start"] for s in starts] and all(0 <= s["keypoint_agreement"] <= 1 for s in starts if "skipped" not in s)
 
 
 def test_single_mode_prints_and_writes_a_verdict_per_frame(good_episode, tmp_path):

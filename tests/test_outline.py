@@ -161,3 +161,46 @@ def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):
     finally:
         aligner.close()
     assert not record["kept"] and np.array_equal(T, T0)
+
+
+def test_other_starts_are_skipped_only_when_none_could_win(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    agreement = _true_keypoint_agreement(panda, ep, T_true)
+    # a margin that a share of at most 1 cannot clear: the depth variants are not aligned at all
+    _, record = align_outline(ep, panda, T_true, OutlineConfig(bootstrap=0, rounds=4, start_min_edge_gain=1.0), agreement)
+    starts = record["starts"]
+    assert record["start"] == "keypoints" and "skipped" not in starts[0]
+    assert len(starts) == 7 and all("skipped" in r and "edge_share" not in r for r in starts[1:])
+    # a margin it can clear: every start is aligned and scored
+    _, record = align_outline(ep, panda, T_true, OutlineConfig(bootstrap=0, rounds=4, start_min_edge_gain=0.0), agreement)
+    assert not any("skipped" in r for r in record["starts"])
+    assert all(0 <= r["edge_share"] <= 1 for r in record["starts"])
+
+
+def test_small_moves_reproject_the_last_outline_instead_of_rendering_again(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = _moved(T_true, 2.0, 0.04)
+    results = {}
+    for px in (0.0, OutlineConfig().rerender_px):
+        T, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, rerender_px=px))
+        results[px] = (episode_errors(T, T_true, panda, ep.joints)["add_m"], record["renders"])
+    (add_every, renders_every), (add_reused, renders_reused) = results[0.0], results[OutlineConfig().rerender_px]
+    # 10 configurations, 15 rounds and the share after them (the share before is at the first
+    # round's pose): at 0 px every new pose renders
+    assert renders_every == 10 * 16
+    assert renders_reused < 0.7 * renders_every
+    assert add_reused < 0.008 and abs(add_reused - add_every) < 0.002, results
+    # the same pose with the outline moved by under the limit: no new render
+    aligner = OutlineAligner(panda, OutlineConfig(rerender_px=1.0))
+    try:
+        q = ep.joints[0]
+        X, n, _ = aligner.outline(T_true, q, ep.intrinsics, 3.0)
+        nudged = _moved(T_true, 0.0, 0.0005)
+        X2, _, _ = aligner.outline(nudged, q, ep.intrinsics, 3.0)
+        far = _moved(T_true, 0.0, 0.05)
+        X3, _, _ = aligner.outline(far, q, ep.intrinsics, 3.0)
+        assert aligner.renders == 2 and X2 is X and X3 is not X
+    finally:
+        aligner.close()

@@ -4,7 +4,8 @@ The keypoint detector's errors on real frames are biased per keypoint, so poolin
 cannot average them away. The robot's outline is evidence of another kind: where the robot meets
 the background the image has an edge, whatever the detector thinks. Starting from the keypoint
 estimate, each round renders the robot (its URDF meshes, posed by FK) in every distinct joint
-configuration of the episode, samples points along the outer outline, and looks along each
+configuration of the episode (or, where the pose has moved the last render's outline by under a
+pixel, re-projects that render's outline points), samples points along the outer outline, and looks along each
 outline normal for the strongest image edge within a search radius that shrinks from round to
 round. The pose is then re-solved on the distances, along the normals, between the projected
 outline points and those edges (robust soft-L1 loss: edges of the background, of a foreign tool
@@ -87,6 +88,12 @@ class OutlineConfig:
     frame_keypoint_weight: float = 1.0
     frame_keypoint_scale_px: float = 3.0
     frame_min_edge_gain: float = 0.02
+    # A configuration is rendered again only when the pose has moved its last outline by more
+    # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
+    # panda_1 and the tuning and held-out synthetic episodes, README): for smaller moves the same
+    # surface points still form the outline, so they are re-projected instead (the contour moves
+    # over the surface only to second order). 0: render in every round.
+    rerender_px: float = 0.5
 
 
 def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
@@ -233,18 +240,41 @@ class OutlineAligner:
         self.cfg = cfg or OutlineConfig()
         self.renderer = SyntheticRenderer(robot, robot.urdf.source_path, RenderSettings(max_faces_per_mesh=self.cfg.mesh_faces), num_props=0)
         self.skip = {robot.link_index(ln) for ln in robot.tool_links} if self.cfg.ignore_tool else set()
+        # per configuration (joints and sampling as bytes): the pose it was last rendered at and
+        # that render's outline samples (points, normals, links)
+        self._outlines: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.renders = 0  # renders so far (outline samples re-projected instead are not counted)
 
     def close(self) -> None:
         self.renderer.close()
+
+    def outline(self, T: np.ndarray, q: np.ndarray, intr: Intrinsics, step_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Outline samples (points `(N, 3)` base frame, normals `(N, 2)`, links `(N,)`; see
+        `outline_samples`) of configuration `q (J,)` seen from `T`: from a new render, or from
+        the last one when `T` moves its outline points by at most `rerender_px`."""
+        key = np.asarray(q, dtype=np.float64).tobytes() + np.array([step_px, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height]).tobytes()
+        last = self._outlines.get(key)
+        if last is not None:
+            T_last, X, n, link = last
+            if not len(X):
+                moved = 0.0 if np.allclose(T, T_last) else np.inf
+            else:
+                moved = float(np.max(np.linalg.norm(project_with_depth(T, intr.K, X)[0] - project_with_depth(T_last, intr.K, X)[0], axis=1)))
+            if moved <= self.cfg.rerender_px * intr.width / REFERENCE_WIDTH_PX:
+                return X, n, link
+        self.renderer.set_joints(q)
+        view = self.renderer.render(intr, T, rgb=False)
+        self.renders += 1
+        X, n, link = outline_samples(view.seg, view.depth, intr, T, step_px, self.skip)
+        self._outlines[key] = (T.copy(), X, n, link)
+        return X, n, link
 
     def _matches(self, T: np.ndarray, joints: np.ndarray, gradients: list, intr: Intrinsics, radius_px: float, step_px: float, min_edge: float) -> tuple[_Matches, int]:
         """Outline samples of every frame at `T` and their edges; also the number of samples."""
         pts, nrm, tgt, frm, lnk = [], [], [], [], []
         total = 0
         for k, (q, grad) in enumerate(zip(joints, gradients)):
-            self.renderer.set_joints(q)
-            view = self.renderer.render(intr, T, rgb=False)
-            X, n, link = outline_samples(view.seg, view.depth, intr, T, step_px, self.skip)
+            X, n, link = self.outline(T, q, intr, step_px)
             if not len(X):
                 continue
             total += len(X)
@@ -371,7 +401,9 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     configurations). A start other than `T0` wins only when its outline lies on edges clearly
     more often than `T0`'s (`start_min_edge_gain`) while it explains the detections about as
     well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
-    `start_max_agreement_loss` less); among those, the highest edge share wins. Returns one
+    `start_max_agreement_loss` less); among those, the highest edge share wins. When the keypoint
+    estimate's share is within that margin of 1, no other start can win and the others are
+    skipped (their records say so). Returns one
     record per start (the keypoint estimate first; `chosen` marks the winner) and the winner's
     briefly aligned pose (unused when the keypoint estimate wins: its full alignment starts
     from `T0` itself)."""
@@ -379,13 +411,18 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     starts = [("keypoints", 1.0)] + [(f"depth x{f:g}", f) for f in c.start_depth_scales]
     records, poses = [], []
     for name, factor in starts:
+        if records and records[0]["edge_share"] + c.start_min_edge_gain > 1.0:
+            # no other start can beat the keypoint estimate by the margin: a share is at most 1
+            records.append({"start": name, "depth_scale": factor, "skipped": "the keypoint estimate's outline already lies on edges", "chosen": False})
+            poses.append(None)
+            continue
         T = T0.copy()
         T[:3, 3] *= factor
         Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
         poses.append(Ta)
         records.append({"start": name, "depth_scale": factor, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False})
     ref = records[0]
-    eligible = [k for k, r in enumerate(records[1:], 1) if r["edge_share"] >= ref["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
+    eligible = [k for k, r in enumerate(records[1:], 1) if "skipped" not in r and r["edge_share"] >= ref["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
     best = max(eligible, key=lambda k: records[k]["edge_share"]) if eligible else 0
     records[best]["chosen"] = True
     return records, poses[best]
@@ -422,6 +459,7 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
         if starts is not None:
             record["starts"] = starts
             record["start"] = next(r["start"] for r in starts if r["chosen"])
+        record["renders"] = aligner.renders
         record["seconds"] = round(time.perf_counter() - t0, 2)
     finally:
         aligner.close()
