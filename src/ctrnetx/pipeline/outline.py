@@ -472,7 +472,7 @@ def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | Non
 
     `points (T, K, 3)` keypoints in the base frame (m), `uv (T, K, 2)` detections (px), `used
     (T, K)` the PnP's inliers. Returns the poses, a record (frames with a pose, frames whose fit
-    was kept, the median share of the outline on edges before / after (kept frames), seconds) and
+    was kept, the median share of the outline on edges before / after (kept frames), renders, seconds) and
     each frame's share of the outline on edges at its returned pose (None without a pose)."""
     from tqdm import tqdm
 
@@ -497,7 +497,7 @@ def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | Non
     finally:
         aligner.close()
     kept = [r for r in records if r["kept"]]
-    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain}
+    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "renders": aligner.renders}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
