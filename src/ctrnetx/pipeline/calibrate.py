@@ -55,6 +55,9 @@ class CalibrationConfig:
     # ... from the better of several starts (the keypoint estimate and depth-scaled variants,
     # `outline.choose_start`): a start far off in depth finds no edges to pull it back
     outline_starts: bool = True
+    # render a configuration again only when the pose moved its last outline by more than this (px
+    # at 320 px width; else re-project that render's outline points), `OutlineConfig.rerender_px`
+    outline_rerender_px: float = 0.5
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -440,7 +443,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         if cfg.outline and any(T is not None for T in T_frames):
             from ctrnetx.pipeline.outline import OutlineConfig, align_frames
 
-            T_frames, summary["frame_outline"], shares = align_frames(episode, robot, T_frames, kp3d, det.uv, used, OutlineConfig(ignore_tool=cfg.outline_ignore_tool), progress)
+            T_frames, summary["frame_outline"], shares = align_frames(episode, robot, T_frames, kp3d, det.uv, used, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px), progress)
         frame_verdicts = [frame_verdict(float(det.confidence[i][used[i]].mean()), shares[i], cfg) if T is not None else None for i, T in enumerate(T_frames)]
         labels = [v["label"] for v in frame_verdicts if v is not None]
         summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline)}
@@ -478,7 +481,7 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     several starts first."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
-    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap)
+    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px)
     T, record = align_outline(episode, robot, T_keypoints, ocfg, keypoint_agreement)
     dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
     dr = _angle_deg(T[:3, :3], T_keypoints[:3, :3])
