@@ -4,8 +4,9 @@ The keypoint detector's errors on real frames are biased per keypoint, so poolin
 cannot average them away. The robot's outline is evidence of another kind: where the robot meets
 the background the image has an edge, whatever the detector thinks. Starting from the keypoint
 estimate, each round renders the robot (its URDF meshes, posed by FK) in every distinct joint
-configuration of the episode (or, where the pose has moved the last render's outline by under a
-pixel, re-projects that render's outline points), samples points along the outer outline, and looks along each
+configuration of the episode (or, where the pose has moved the last render's outline by at most
+`rerender_px`, half a pixel, re-projects that render's outline points), samples points along the
+outer outline, and looks along each
 outline normal for the strongest image edge within a search radius that shrinks from round to
 round. The pose is then re-solved on the distances, along the normals, between the projected
 outline points and those edges (robust soft-L1 loss: edges of the background, of a foreign tool
