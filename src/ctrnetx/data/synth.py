@@ -145,16 +145,19 @@ class SampleMaker:
         """Link origins `(L, 3)` in the base frame (m)."""
         return self._link_poses(q, self._tool_extra(scene))[0, :, :3, 3].numpy()
 
-    def _tool_point(self, pts: np.ndarray) -> np.ndarray:
-        """Where the tool is mounted (the flange's origin, else the last link's), from link
-        origins `pts (L, 3)`: close-up partial views aim there."""
-        return pts[self.robot.link_index(self.robot.flange_link)] if self.robot.flange_link else pts[-1]
+    def _place_camera(self, pts: np.ndarray, intr: Intrinsics, rng: np.random.Generator, regime: str) -> np.ndarray:
+        """`T_cam_base` for `regime` from link origins `pts (L, 3)`; close-up partial views aim at
+        the flange's origin (without a flange, `camera_partial`'s default: the last link's)."""
+        if regime == "full":
+            return camera_full(pts, intr, rng)
+        tool = pts[self.robot.link_index(self.robot.flange_link)] if self.robot.flange_link else None
+        return camera_partial(pts, intr, rng, self.cfg.randomization.camera, tool)
 
     def new_scene(self, rng: np.random.Generator, q_ref: np.ndarray, regime: str) -> Scene:
         cfg, rz = self.cfg, self.cfg.randomization
         intr = sample_intrinsics(rng, cfg.width, cfg.height, rz.camera)
         pts = self._robot_points(q_ref)
-        T = camera_full(pts, intr, rng) if regime == "full" else camera_partial(pts, intr, rng, rz.camera, self._tool_point(pts))
+        T = self._place_camera(pts, intr, rng, regime)
         lc = rz.lighting
         az, el = rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.4)
         light = Light(
@@ -177,7 +180,7 @@ class SampleMaker:
         """The same scene seen by a newly drawn camera (intrinsics and pose)."""
         intr = sample_intrinsics(rng, self.cfg.width, self.cfg.height, self.cfg.randomization.camera)
         pts = self._robot_points(q_ref, scene)
-        T = camera_full(pts, intr, rng) if regime == "full" else camera_partial(pts, intr, rng, self.cfg.randomization.camera, self._tool_point(pts))
+        T = self._place_camera(pts, intr, rng, regime)
         bg = background_image(rng, self.cfg.width, self.cfg.height, self.photos, self.cfg.randomization.background)
         return Scene(intr, T, scene.light, bg, scene.tool_mode, scene.tool_opening, scene.stand_in, scene.table)
 
