@@ -139,15 +139,38 @@ def test_single_frames_are_pulled_off_their_biased_keypoints_by_their_outline(ep
     kp3d = panda.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "dense").numpy()
     uv, z = project_with_depth(T_bias, ep.intrinsics.K, kp3d)
     used = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < ep.intrinsics.width) & (uv[..., 1] >= 0) & (uv[..., 1] < ep.intrinsics.height)
-    T_frames = [T_bias.copy() for _ in range(len(ep))]
-    T_frames[1] = None
-    out, record, shares = align_frames(ep, panda, T_frames, kp3d, uv, used, OutlineConfig())
-    assert out[1] is None and record["frames_with_pose"] == len(ep) - 1 and record["frames_kept"] >= 0.6 * record["frames_with_pose"]
+    candidates = [[("biased", T_bias.copy(), used[i])] for i in range(len(ep))]
+    candidates[1] = []
+    chosen, out, record, shares = align_frames(ep, panda, candidates, kp3d, uv, OutlineConfig())
+    assert out[1] is None and chosen[1] is None and set(chosen) - {None} == {0}
+    assert record["frames_with_pose"] == len(ep) - 1 and record["frames_kept"] >= 0.6 * record["frames_with_pose"]
+    assert record["chosen"] == {"biased": len(ep) - 1}
     assert shares[1] is None and all(0.0 <= s <= 1.0 for i, s in enumerate(shares) if i != 1)
     assert record["edge_share_after"] >= record["edge_share_before"] + record["min_edge_gain"]
     before = episode_errors(T_bias, T_true, panda, ep.joints[:1])["add_m"]
     after = [episode_errors(T, T_true, panda, ep.joints[i:i + 1])["add_m"] for i, T in enumerate(out) if T is not None]
     assert np.median(after) < 0.4 * before, (before, after)
+
+
+def test_each_frame_keeps_the_candidate_whose_outline_lies_on_edges(episode_dir, panda):
+    """Two candidates per frame, one 25 % too far (beyond what the fit can pull back) and one
+    near the truth, listed first and second: every frame keeps the second, whatever the order."""
+    from ctrnetx.pipeline.outline import align_frames
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T_far = T_true.copy()
+    T_far[:3, 3] *= 1.25
+    T_near = _moved(T_true, 0.3, 0.005)
+    none = np.zeros(1, bool)
+    cfg = OutlineConfig(frame_keypoint_weight=0.0)
+    frames = list(range(0, len(ep), 2))
+    for want, order in ((1, (T_far, T_near)), (0, (T_near, T_far))):
+        candidates = [[(f"c{k}", T.copy(), none) for k, T in enumerate(order)] if i in frames else [] for i in range(len(ep))]
+        chosen, out, record, shares = align_frames(ep, panda, candidates, np.zeros((len(ep), 1, 3)), np.zeros((len(ep), 1, 2)), cfg)
+        assert [chosen[i] for i in frames] == [want] * len(frames) and record["chosen"] == {f"c{want}": len(frames)}
+        for i in frames:
+            assert episode_errors(out[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02
 
 
 def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):

@@ -88,6 +88,42 @@ def test_single_mode_flags_frames_on_weak_keypoints_and_pools_the_others(episode
     assert episode_errors(combine_poses([T for T in cal.T_frames if T is not None]), T_true, panda, ep.joints)["add_m"] > 0.03
 
 
+def test_single_frames_also_get_a_candidate_without_the_tool_parts_keypoints(episode_dir, panda):
+    """A foreign tool biases the keypoints next to it (the end effector's, 12 px off, inside the
+    RANSAC radius). Each frame then has a second candidate pose, solved without them (re-selection
+    does not bring them back), nearer the truth than the one on all keypoints. Only the outline
+    chooses, so without it (or with the check off) there is one candidate per frame; with it the
+    frame records say which candidate each pose rests on."""
+    from ctrnetx.pipeline.calibrate import _frame_candidates
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 0.3, 0.0)
+    kps = panda.keypoint_set("ctrnetx")
+    tool = np.array([p == panda.tool_part for p in kps.parts])
+    assert panda.tool_part == "end_effector" and tool.sum() == 6
+    det.uv[:, tool] += np.array([12.0, -6.0])
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints), "ctrnetx").numpy()
+    selected = det.confidence > 0.5
+    K, w, h = ep.intrinsics.K, ep.intrinsics.width, ep.intrinsics.height
+    args = (panda, kps, kp3d, det, selected, K, None, w, h, 16.0)
+    reasons = [None] * len(ep)
+    cands = _frame_candidates(*args, CalibrationConfig(mode="single"), reasons)
+    assert all(len(c) == 2 for c in cands) and reasons == [None] * len(ep)
+    assert all(c[0][0] == "all keypoints" and c[1][0] == "without end_effector" for c in cands)
+    assert all((c[0][2] & tool).any() and not (c[1][2] & tool).any() for c in cands)
+    err = lambda T, i: episode_errors(T, T_true, panda, ep.joints[i:i + 1])["add_m"]  # noqa: E731
+    assert np.median([err(c[1][1], i) for i, c in enumerate(cands)]) < 0.5 * np.median([err(c[0][1], i) for i, c in enumerate(cands)])
+    for cfg in (CalibrationConfig(mode="single", outline=False), CalibrationConfig(mode="single", frame_without_tool_part=False)):
+        assert all(len(c) == 1 for c in _frame_candidates(*args, cfg, reasons))
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(mode="single", bootstrap=0))
+    sources = [r["keypoints_from"] for r in cal.frame_records() if r["T_cam_base"] is not None]
+    assert len(sources) == len(ep) and set(sources) <= {"all keypoints", "without end_effector"}
+    assert cal.summary["frame_outline"]["chosen"] == {s: sources.count(s) for s in set(sources)}
+    for i, s in enumerate(sources):
+        assert (cal.used[i] & tool).any() == (s == "all keypoints")
+
+
 def test_single_mode_overlays_draw_each_frames_own_pose_coloured_by_its_verdict(episode_dir, panda, tmp_path):
     from ctrnetx.data.io import read_image
     from ctrnetx.pipeline.overlay import DOUBTFUL_COLOR, OUTLINE_COLOR, write_overlays

@@ -101,6 +101,15 @@ def test_inline_two_link_robot():
     assert torch.allclose(tip, torch.tensor([[0.0, 0.5, 0.1], [0.5, 0.0, 0.1]], dtype=torch.float64), atol=1e-9)
 
 
+def test_the_tool_part_is_the_part_holding_the_flange(panda):
+    assert panda.tool_part == "end_effector"
+    assert robot_from_urdf_model(parse_urdf(TWO_LINK)).tool_part is None  # no flange or tool named
+    arm = {"parts": {"fixed": ["base"], "moving": ["upper", "tip"]}}
+    assert robot_from_urdf_model(parse_urdf(TWO_LINK), {**arm, "flange_link": "tip"}).tool_part == "moving"
+    assert robot_from_urdf_model(parse_urdf(TWO_LINK), {**arm, "tool_links": ["upper"]}).tool_part == "moving"
+    assert robot_from_urdf_model(parse_urdf(TWO_LINK), {"parts": {"fixed": ["base"]}, "flange_link": "tip"}).tool_part is None
+
+
 def test_bad_inputs(panda, tmp_path):
     with pytest.raises(InputError, match="7 joints"):
         panda.forward_kinematics(torch.zeros(2, 6))

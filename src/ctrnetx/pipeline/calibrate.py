@@ -76,6 +76,11 @@ class CalibrationConfig:
     # "usable"; chosen on the tuning episodes (seeds 6001 / 6002, model v9), docs/error_budget.md
     frame_doubtful_confidence: float = 0.3
     frame_doubtful_edge_share: float = 0.6
+    # single mode with the outline: each frame's pose is also solved without the keypoints of the
+    # part the tool is mounted on (`Robot.tool_part`; a foreign tool hides or changes what is
+    # around them), both candidates are fitted to the frame's outline, and the one with more of
+    # its outline on image edges is kept (README, single frames)
+    frame_without_tool_part: bool = True
 
 
 @dataclass
@@ -86,7 +91,8 @@ class Calibration:
     the detections it rests on (`uv (T, K, 2)` px, `confidence (T, K)`); the visibility decision
     (`visibility.part_prob (T, P)`, `part_visible (T, P)`, `keypoint_ok (T, K)`: selected); `used
     (T, K)`: the keypoints the final pose rests on; single mode: `T_frames` (T,) per-frame poses or
-    None with `reasons`, and `frame_verdicts` (T,) (`frame_verdict`, None without a pose).
+    None with `reasons`, `frame_verdicts` (T,) (`frame_verdict`, None without a pose) and
+    `frame_sources` (T,), which candidate's keypoints each pose rests on (`_frame_candidates`).
     `frame_records()` builds the per-frame JSON when it is written."""
 
     T_cam_base: np.ndarray | None
@@ -99,6 +105,7 @@ class Calibration:
     T_frames: list[np.ndarray | None] | None = None
     reasons: list[str | None] | None = None
     frame_verdicts: list[dict | None] | None = None
+    frame_sources: list[str | None] | None = None
 
     def frame_records(self) -> list[dict]:
         """One JSON record per frame: image, keypoints, confidences, part visibility, which
@@ -118,8 +125,11 @@ class Calibration:
                 rec["T_cam_base"] = self.T_frames[i].tolist() if self.T_frames[i] is not None else None
                 if self.T_frames[i] is None:
                     rec["reason"] = self.reasons[i]
-                elif self.frame_verdicts is not None and self.frame_verdicts[i] is not None:
-                    rec["verdict"] = self.frame_verdicts[i]
+                else:
+                    if self.frame_sources is not None and self.frame_sources[i] is not None:
+                        rec["keypoints_from"] = self.frame_sources[i]
+                    if self.frame_verdicts is not None and self.frame_verdicts[i] is not None:
+                        rec["verdict"] = self.frame_verdicts[i]
             records.append(rec)
         return records
 
@@ -404,6 +414,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     T_frames: list[np.ndarray | None] = [None] * len(episode)
     reasons: list[str | None] = [None] * len(episode)
     frame_verdicts: list[dict | None] | None = None
+    frame_sources: list[str | None] | None = None
     used = np.zeros_like(vis.keypoint_ok)
     summary: dict = {"mode": cfg.mode, "visibility": cfg.visibility, "decoder": cfg.decoder, "keypoint_shrink": shrink}
     T_final: np.ndarray | None = None
@@ -432,18 +443,19 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         else:
             summary["reason"] = result.reason
     else:
-        for i in range(len(episode)):
-            r, use = _solve_and_reselect(kp3d[i], det.uv[i], det.confidence[i], vis.keypoint_ok[i], K, dist, w, h, thr, cfg)
-            if r.ok:
-                T_frames[i] = r.T_cam_obj
-                used[i][use] = r.inliers
-            else:
-                reasons[i] = r.reason
+        candidates = _frame_candidates(robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, reasons)
+        for i, cands in enumerate(candidates):
+            if cands:
+                T_frames[i], used[i] = cands[0][1], cands[0][2]
         shares: list[float | None] = [None] * len(episode)
-        if cfg.outline and any(T is not None for T in T_frames):
+        frame_sources = [c[0][0] if c else None for c in candidates]
+        if cfg.outline and any(candidates):
             from ctrnetx.pipeline.outline import OutlineConfig, align_frames
 
-            T_frames, summary["frame_outline"], shares = align_frames(episode, robot, T_frames, kp3d, det.uv, used, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px), progress)
+            chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px), progress)
+            for i, j in enumerate(chosen):
+                if j is not None:
+                    frame_sources[i], _, used[i] = candidates[i][j]
         frame_verdicts = [frame_verdict(float(det.confidence[i][used[i]].mean()), shares[i], cfg) if T is not None else None for i, T in enumerate(T_frames)]
         labels = [v["label"] for v in frame_verdicts if v is not None]
         summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline)}
@@ -471,7 +483,36 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["keypoint_set"] = kps.name
     summary["keypoint_names"] = list(kps.names)
     single = cfg.mode == "single"
-    return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts)
+    return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts, frame_sources if single else None)
+
+
+def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dist, w, h, thr, cfg: CalibrationConfig, reasons: list) -> list[list[tuple[str, np.ndarray, np.ndarray]]]:
+    """Single mode: each frame's candidate poses `(label, T (4, 4), used (K,))`, from PnP on its
+    selected keypoints ("all keypoints") and, with `cfg.frame_without_tool_part` and the outline on
+    (which chooses), without the keypoints of the robot's tool part ("without PART"), when the
+    first rests on any of them or gave no pose. Frames without a candidate get the first PnP's
+    reason in `reasons`."""
+    tool = robot.tool_part if (cfg.frame_without_tool_part and cfg.outline) else None
+    tool_cols = np.array([p == tool for p in kps.parts]) if tool else np.zeros(len(kps.parts), bool)
+    out = []
+    for i in range(len(selected)):
+        cands = []
+        r, use = _solve_and_reselect(kp3d[i], det.uv[i], det.confidence[i], selected[i], K, dist, w, h, thr, cfg)
+        if r.ok:
+            u = np.zeros(len(use), bool)
+            u[use] = r.inliers
+            cands.append(("all keypoints", r.T_cam_obj, u))
+        if tool_cols.any() and ((cands and (cands[0][2] & tool_cols).any()) or (not cands and (selected[i] & tool_cols).any())):
+            conf = np.where(tool_cols, 0.0, det.confidence[i])  # so that re-selection cannot bring them back
+            r2, use2 = _solve_and_reselect(kp3d[i], det.uv[i], conf, selected[i] & ~tool_cols, K, dist, w, h, thr, cfg)
+            if r2.ok:
+                u = np.zeros(len(use2), bool)
+                u[use2] = r2.inliers
+                cands.append((f"without {tool}", r2.T_cam_obj, u))
+        if not cands:
+            reasons[i] = r.reason
+        out.append(cands)
+    return out
 
 
 def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, keypoint_agreement=None) -> np.ndarray:

@@ -16,7 +16,9 @@ them.
 
 In single-frame mode (`align_frames`) one configuration's outline is too little to hold a pose
 against clutter: each frame's pose is fitted to its outline and its own keypoints together, and
-kept only where clearly more of the outline then lies on edges.
+kept only where clearly more of the outline then lies on edges. A frame may bring several
+candidate poses (solved on different keypoints); the one whose outline ends with more of it on
+edges is kept.
 
 Everything is geometry and image gradients: nothing here was learnt, so it does not inherit the
 detector's sim-to-real gap. Pixel quantities are given at 320 px image width and scaled with the
@@ -467,40 +469,53 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     return T, record
 
 
-def align_frames(episode: Episode, robot: Robot, T_frames: list[np.ndarray | None], points: np.ndarray, uv: np.ndarray, used: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[np.ndarray | None], dict, list[float | None]]:
-    """Single-frame mode: refine each frame's pose (`T_frames`, None where PnP gave none) on its
-    own outline and the keypoints its PnP used (`OutlineAligner.align_frame`).
+def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str, np.ndarray, np.ndarray]]], points: np.ndarray, uv: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[int | None], list[np.ndarray | None], dict, list[float | None]]:
+    """Single-frame mode: refine each frame's candidate poses on its own outline and the keypoints
+    each rests on (`OutlineAligner.align_frame`), and keep the candidate with most of its outline
+    on image edges (the first on a tie).
 
-    `points (T, K, 3)` keypoints in the base frame (m), `uv (T, K, 2)` detections (px), `used
-    (T, K)` the PnP's inliers. Returns the poses, a record (frames with a pose, frames whose fit
-    was kept, the median share of the outline on edges before / after (kept frames), renders, seconds) and
-    each frame's share of the outline on edges at its returned pose (None without a pose)."""
+    `candidates[i]`: frame i's candidates `(label, T (4, 4), used (K,))`, a pose and the keypoints
+    its PnP used; empty where PnP gave none. `points (T, K, 3)` keypoints in the base frame (m),
+    `uv (T, K, 2)` detections (px). Returns per frame the index of the chosen candidate and its
+    pose (None without candidates), a record (frames with a pose, frames whose fit was kept, the
+    median share of the outline on edges before / after (kept frames), how often each label won,
+    renders, seconds) and each frame's share of the outline on edges at its returned pose."""
     from tqdm import tqdm
 
     cfg = cfg or OutlineConfig()
     t0 = time.perf_counter()
-    out = list(T_frames)
-    todo = [i for i, T in enumerate(T_frames) if T is not None]
+    n = len(candidates)
+    chosen: list[int | None] = [None] * n
+    out: list[np.ndarray | None] = [None] * n
+    todo = [i for i, c in enumerate(candidates) if c]
     dist = episode.distortion
     if dist is not None and np.any(dist != 0):
         # the images are undistorted before their edges are used: so are the detections
         K = episode.intrinsics.K
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, dist, P=K).reshape(uv.shape)
     records = []
-    shares: list[float | None] = [None] * len(T_frames)
+    wins: dict[str, int] = {}
+    shares: list[float | None] = [None] * n
     aligner = OutlineAligner(robot, cfg)
     try:
         for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
             image = episode_frames(episode, [i])[0]
-            out[i], rec = aligner.align_frame(T_frames[i], episode.joints[i], image, episode.intrinsics, points[i][used[i]], uv[i][used[i]])
-            shares[i] = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+            best = None
+            for j, (label, T0, used) in enumerate(candidates[i]):
+                T, rec = aligner.align_frame(T0, episode.joints[i], image, episode.intrinsics, points[i][used], uv[i][used])
+                share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                if best is None or share > best[0]:
+                    best = (share, j, T, rec)
+            shares[i], chosen[i], out[i], rec = best
+            label = candidates[i][chosen[i]][0]
+            wins[label] = wins.get(label, 0) + 1
             records.append(rec)
     finally:
         aligner.close()
     kept = [r for r in records if r["kept"]]
-    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "renders": aligner.renders}
+    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "chosen": wins, "renders": aligner.renders}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
-    return out, summary, shares
+    return chosen, out, summary, shares

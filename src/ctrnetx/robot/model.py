@@ -276,3 +276,13 @@ class Robot:
     @property
     def part_names(self) -> tuple[str, ...]:
         return tuple(self.parts)
+
+    @property
+    def tool_part(self) -> str | None:
+        """The part the tool is mounted on (it holds the flange link, else a tool link); None when
+        the spec names neither or no part holds them."""
+        for link in ([self.flange_link] if self.flange_link else []) + list(self.tool_links):
+            for part, links in self.parts.items():
+                if link in links:
+                    return part
+        return None
