@@ -236,6 +236,11 @@ def test_single_mode_prints_and_writes_a_verdict_per_frame(good_episode, tmp_pat
     assert counts["usable"] + counts["doubtful"] == len(posed) > 0
     assert all(fr["verdict"]["label"] in ("usable", "doubtful") and "edge_share" in fr["verdict"] for fr in posed)
     assert f"frames: {counts['usable']} usable, {counts['doubtful']} doubtful" in r.stdout
+    chosen = res["frame_outline"]["chosen"]
+    assert sum(chosen.values()) == len(posed) and set(chosen) <= {"all keypoints", "without end_effector"}
+    assert all(fr["keypoints_from"] in chosen for fr in posed)
+    n = chosen.get("without end_effector", 0)
+    assert (f"{n} frame poses rest on the keypoints without end_effector" in r.stdout) == (n > 0)
 
 
 def test_calibrate_on_a_dataset_root_says_it_holds_episodes(good_episode, tmp_path):

@@ -175,6 +175,9 @@ def _print_calibration(res: dict) -> None:
         o = res["frame_outline"]
         typer.echo(f"outline: {o['frames_kept']} of {o['frames_with_pose']} frame poses refined on their own outline and keypoints "
                    f"(kept where at least {100 * o['min_edge_gain']:.0f} % more of the outline lies on edges; {o['seconds']:.1f} s)")
+        others = {k: n for k, n in o.get("chosen", {}).items() if k != "all keypoints"}
+        if others:
+            typer.echo("outline: " + ", ".join(f"{n} frame poses rest on the keypoints {k}" for k, n in others.items()) + " (their outline lay better on edges than with all keypoints)")
     if "frame_verdicts" in res:
         v = res["frame_verdicts"]
         cues = "mean keypoint confidence and outline on edges" if v["edge_share_measured"] else "mean keypoint confidence (outline off)"
