@@ -122,6 +122,10 @@ def test_single_frames_also_get_a_candidate_without_the_tool_parts_keypoints(epi
     assert cal.summary["frame_outline"]["chosen"] == {s: sources.count(s) for s in set(sources)}
     for i, s in enumerate(sources):
         assert (cal.used[i] & tool).any() == (s == "all keypoints")
+    # a frame stops at a candidate with its whole outline on edges (the first wins ties): the
+    # second is fitted exactly where the first did not reach 1
+    whole_first = sum(1 for r in cal.frame_records() if r["keypoints_from"] == "all keypoints" and r["verdict"]["edge_share"] >= 1.0)
+    assert whole_first > 0 and cal.summary["frame_outline"]["candidates_fitted"] == 2 * len(ep) - whole_first
 
 
 def test_single_mode_overlays_draw_each_frames_own_pose_coloured_by_its_verdict(episode_dir, panda, tmp_path):

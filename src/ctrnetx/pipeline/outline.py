@@ -479,7 +479,9 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     `uv (T, K, 2)` detections (px). Returns per frame the index of the chosen candidate and its
     pose (None without candidates), a record (frames with a pose, frames whose fit was kept, the
     median share of the outline on edges before / after (kept frames), how often each label won,
-    renders, seconds) and each frame's share of the outline on edges at its returned pose."""
+    candidates fitted (a frame stops at a candidate with all of its outline on edges: none after
+    it could win), renders, seconds) and each frame's share of the outline on edges at its
+    returned pose."""
     from tqdm import tqdm
 
     cfg = cfg or OutlineConfig()
@@ -495,6 +497,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, dist, P=K).reshape(uv.shape)
     records = []
     wins: dict[str, int] = {}
+    fits = 0
     shares: list[float | None] = [None] * n
     aligner = OutlineAligner(robot, cfg)
     try:
@@ -503,9 +506,12 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
             best = None
             for j, (label, T0, used) in enumerate(candidates[i]):
                 T, rec = aligner.align_frame(T0, episode.joints[i], image, episode.intrinsics, points[i][used], uv[i][used])
+                fits += 1
                 share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
                 if best is None or share > best[0]:
                     best = (share, j, T, rec)
+                if share >= 1.0:
+                    break  # no later candidate can have more of its outline on edges (ties keep the first)
             shares[i], chosen[i], out[i], rec = best
             label = candidates[i][chosen[i]][0]
             wins[label] = wins.get(label, 0) + 1
@@ -513,7 +519,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     finally:
         aligner.close()
     kept = [r for r in records if r["kept"]]
-    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "chosen": wins, "renders": aligner.renders}
+    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "chosen": wins, "candidates_fitted": fits, "renders": aligner.renders}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
