@@ -8,7 +8,7 @@ Robot spec YAML (all keys but `urdf` optional)::
     joints: [panda_joint1, ..., panda_joint7]       # actuated joints in order; default: all movable, non-mimic
     default_joint_values: {panda_finger_joint1: 0.04}
     tool_links: [panda_hand]                        # the mounted gripper; synthetic data may swap it
-    flange_link: panda_link8                        # where a tool is mounted
+    flange_link: panda_link8                        # where a tool is mounted; its part is `Robot.tool_part`
     home_joint_values: [0, -0.785, 0, -2.356, 0, 1.571, 0.785]  # a typical working pose, for sampling
     parts:                                          # part name -> links; default: every link its own part
       base: [panda_link0]
