@@ -424,8 +424,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         if result.ok:
             T_final = result.T_cam_obj
             summary["ransac_fallback"] = bool(result.extras.get("ransac_fallback", False))  # no consensus: solved on all points
-            used = np.zeros_like(use)
-            used[use] = result.inliers
+            used = _used_mask(use, result.inliers)
             shrink_points = None
             if cfg.keypoint_shrink_std:
                 q = torch.as_tensor(episode.joints, dtype=torch.float64)
@@ -444,18 +443,17 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             summary["reason"] = result.reason
     else:
         candidates = _frame_candidates(robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, reasons)
-        for i, cands in enumerate(candidates):
-            if cands:
-                T_frames[i], used[i] = cands[0][1], cands[0][2]
+        chosen: list[int | None] = [0 if c else None for c in candidates]  # without the outline: the first
+        T_frames = [c[0][1] if c else None for c in candidates]
         shares: list[float | None] = [None] * len(episode)
-        frame_sources = [c[0][0] if c else None for c in candidates]
         if cfg.outline and any(candidates):
             from ctrnetx.pipeline.outline import OutlineConfig, align_frames
 
             chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px), progress)
-            for i, j in enumerate(chosen):
-                if j is not None:
-                    frame_sources[i], _, used[i] = candidates[i][j]
+        frame_sources = [None] * len(episode)
+        for i, j in enumerate(chosen):
+            if j is not None:
+                frame_sources[i], _, used[i] = candidates[i][j]
         frame_verdicts = [frame_verdict(float(det.confidence[i][used[i]].mean()), shares[i], cfg) if T is not None else None for i, T in enumerate(T_frames)]
         labels = [v["label"] for v in frame_verdicts if v is not None]
         summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline)}
@@ -486,6 +484,13 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts, frame_sources if single else None)
 
 
+def _used_mask(selection: np.ndarray, inliers: np.ndarray) -> np.ndarray:
+    """The keypoints a PnP rests on, shaped like its `selection`: its `inliers` (one per selected keypoint)."""
+    used = np.zeros_like(selection, dtype=bool)
+    used[selection] = inliers
+    return used
+
+
 def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dist, w, h, thr, cfg: CalibrationConfig, reasons: list) -> list[list[tuple[str, np.ndarray, np.ndarray]]]:
     """Single mode: each frame's candidate poses `(label, T (4, 4), used (K,))`, from PnP on its
     selected keypoints ("all keypoints") and, with `cfg.frame_without_tool_part` and the outline on
@@ -499,16 +504,12 @@ def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dis
         cands = []
         r, use = _solve_and_reselect(kp3d[i], det.uv[i], det.confidence[i], selected[i], K, dist, w, h, thr, cfg)
         if r.ok:
-            u = np.zeros(len(use), bool)
-            u[use] = r.inliers
-            cands.append(("all keypoints", r.T_cam_obj, u))
+            cands.append(("all keypoints", r.T_cam_obj, _used_mask(use, r.inliers)))
         if tool_cols.any() and ((cands and (cands[0][2] & tool_cols).any()) or (not cands and (selected[i] & tool_cols).any())):
             conf = np.where(tool_cols, 0.0, det.confidence[i])  # so that re-selection cannot bring them back
             r2, use2 = _solve_and_reselect(kp3d[i], det.uv[i], conf, selected[i] & ~tool_cols, K, dist, w, h, thr, cfg)
             if r2.ok:
-                u = np.zeros(len(use2), bool)
-                u[use2] = r2.inliers
-                cands.append((f"without {tool}", r2.T_cam_obj, u))
+                cands.append((f"without {tool}", r2.T_cam_obj, _used_mask(use2, r2.inliers)))
         if not cands:
             reasons[i] = r.reason
         out.append(cands)
