@@ -1,5 +1,5 @@
-"""Helpers shared by the benchmark scripts: cached detections and the 2D error of detections
-against the projections of a reference pose."""
+"""Helpers shared by the benchmark scripts: cached detections, the 2D error of detections
+against the projections of a reference pose, and the network mask against the silhouette there."""
 
 from __future__ import annotations
 
@@ -7,10 +7,12 @@ import hashlib
 import os
 import time
 
+import cv2
 import numpy as np
 import torch
 
 from ctrnetx.data.episode import Episode
+from ctrnetx.eval.metrics import mask_iou
 from ctrnetx.models.store import default_model_path
 from ctrnetx.geometry.intrinsics import project_with_depth
 from ctrnetx.pipeline.calibrate import CalibrationConfig, run_detection
@@ -102,3 +104,27 @@ def detection_errors(robot, kps, episode: Episode, det: Detections, T_true: np.n
         "parts": parts,
         "keypoints": per_kp,
     }
+
+
+def mask_agreement(robot, episode: Episode, det: Detections, T_true: np.ndarray, frames: int = 40, tool_radius_m: float = 0.15) -> dict:
+    """IoU of the network's robot mask (`mask_prob > 0.5`, resized to the image) with the robot
+    rendered at the reference pose, on up to `frames` evenly spaced frames: median and p10 over the
+    frames, and the median with the pixels within `tool_radius_m` of the flange left out (where a
+    tool the robot description lacks, such as panda_1's checkerboard plate, may be)."""
+    from ctrnetx.pipeline.overlay import render_robot_mask
+    from ctrnetx.render.silhouette import tool_zone
+    from ctrnetx.render.synthetic import SyntheticRenderer
+
+    intr = episode.intrinsics
+    idx = sorted(set(np.linspace(0, len(episode) - 1, min(frames, len(episode))).round().astype(int).tolist()))
+    renderer = SyntheticRenderer(robot, robot.urdf.source_path)
+    try:
+        ref = np.stack([render_robot_mask(renderer, robot, episode.joints[i], intr, T_true) for i in idx])
+    finally:
+        renderer.close()
+    net = np.stack([cv2.resize(det.mask_prob[i].astype(np.float32), (intr.width, intr.height), interpolation=cv2.INTER_LINEAR) > 0.5 for i in idx])
+    q = torch.as_tensor(episode.joints[idx], dtype=torch.float64)
+    zone = tool_zone(robot, q, torch.as_tensor(T_true), torch.as_tensor(intr.K), intr.height, intr.width, tool_radius_m).numpy()
+    iou = np.array([mask_iou(n, r) for n, r in zip(net, ref)])
+    iou_arm = np.array([mask_iou(n & ~z, r & ~z) for n, r, z in zip(net, ref, zone)])
+    return {"frames": len(idx), "median_iou": float(np.median(iou)), "p10_iou": float(np.percentile(iou, 10)), "median_iou_without_tool_zone": float(np.median(iou_arm))}

@@ -25,7 +25,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _bench_common import cached_detections, detection_errors, episode_name  # noqa: E402
+from _bench_common import cached_detections, detection_errors, episode_name, mask_agreement  # noqa: E402
 
 from ctrnetx.data.episode import load_episode, robot_ref_of  # noqa: E402
 from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
@@ -74,6 +74,7 @@ def score_episode(path: str, model, model_path: str | None, cfg_batch: Calibrati
     T_all = combine_poses(posed) if posed else None
     row["single_verdicts"]["combined_all_add_m"] = float(np.mean([add_error(T_all, T_true, p) for p in dream]))
     row["detections_2d"] = detection_errors(robot, kps, ep, det, T_true, cfg_batch.confidence_threshold)
+    row["mask"] = mask_agreement(robot, ep, det, T_true)
     row["seconds"] = time.perf_counter() - t0
     return row
 
@@ -115,11 +116,17 @@ def print_tables(rows: list[dict]) -> None:
     for name, auc_b, add_b, auc_s, add_s in PAPER_ROWS:
         print(f"| {name} | {auc_b} | {add_b} / - | - | - | - | - | - | - | {auc_s} | {add_s} / - | - |")
     print("\n2D error of confident in-frame detections against the reference projections (px):")
-    print("| episode | keypoints | median | p90 | under 3 px | " + " | ".join(rows[0]["detections_2d"]["parts"]) + " |")
-    print("|---|---|---|---|---|" + "---|" * len(rows[0]["detections_2d"]["parts"]))
+    print("and the network's robot mask against the robot rendered at the reference pose (IoU over up to 40 frames; 'arm': pixels within 0.15 m of the flange left out):")
+    print("| episode | keypoints | median | p90 | under 3 px | " + " | ".join(rows[0]["detections_2d"]["parts"]) + " | mask IoU median / p10 | arm mask IoU |")
+    print("|---|---|---|---|---|" + "---|" * len(rows[0]["detections_2d"]["parts"]) + "---|---|")
     for r in rows:
-        d = r["detections_2d"]
-        print(f"| {r['episode']} | {d['count']} | {d['median_px']:.1f} | {d['p90_px']:.1f} | {100 * d['under_3px']:.0f}% | " + " | ".join(f"{v['median_px']:.1f}" for v in d["parts"].values()) + " |")
+        d, m = r["detections_2d"], r["mask"]
+        print(f"| {r['episode']} | {d['count']} | {d['median_px']:.1f} | {d['p90_px']:.1f} | {100 * d['under_3px']:.0f}% | " + " | ".join(f"{v['median_px']:.1f}" for v in d["parts"].values())
+              + f" | {m['median_iou']:.2f} / {m['p10_iou']:.2f} | {m['median_iou_without_tool_zone']:.2f} |")
+    if len(rows) > 1:
+        med = lambda key: float(np.median([r["mask"][key] for r in rows]))  # noqa: E731
+        print(f"| **all {len(rows)}: median over episodes** | - | {np.median([r['detections_2d']['median_px'] for r in rows]):.1f} | - | - | " + " | ".join("-" for _ in rows[0]["detections_2d"]["parts"])
+              + f" | {med('median_iou'):.2f} / {med('p10_iou'):.2f} | {med('median_iou_without_tool_zone'):.2f} |")
     print("\nsingle mode, per-frame verdicts (frames with a pose): share doubtful, median ADD of usable / doubtful frames, share of the frames > 100 mm off flagged and of the others, ADD of the episode pose pooled from the usable frames (from all frames with a pose):")
     print("| episode | frames with a pose | doubtful | median ADD usable / doubtful mm | > 100 mm off flagged | others flagged | pooled pose ADD mm (all frames) |")
     print("|---|---|---|---|---|---|---|")

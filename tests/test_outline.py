@@ -13,10 +13,13 @@ from ctrnetx.pipeline.outline import (
     OutlineAligner,
     OutlineConfig,
     align_outline,
+    choose_start,
     distinct_configurations,
     episode_frames,
     nearest_edges,
     representative_frames,
+    robot_centre,
+    start_poses,
 )
 
 
@@ -119,7 +122,7 @@ def test_a_good_keypoint_estimate_keeps_its_start(episode_dir, panda):
     T0 = _moved(T_true, 0.5, 0.005)
     _, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, rounds=8), _true_keypoint_agreement(panda, ep, T_true))
     assert record["start"] == "keypoints"
-    assert record["starts"][0]["keypoint_agreement"] > max(r["keypoint_agreement"] for r in record["starts"] if r["depth_scale"] in (0.7, 1.4))
+    assert record["starts"][0]["keypoint_agreement"] > max(r["keypoint_agreement"] for r in record["starts"] if r.get("depth_scale") in (0.7, 1.4))
 
 
 def test_single_frames_are_pulled_off_their_biased_keypoints_by_their_outline(episode_dir, panda):
@@ -186,6 +189,59 @@ def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):
     assert not record["kept"] and np.array_equal(T, T0)
 
 
+class _EdgesNearTheTruth:
+    """Stands in for `OutlineAligner` in `choose_start`: leaves each start where it is and scores
+    it by its rotation from `T_true` (share 1 at the truth, 0 at 20 deg and beyond), the way a
+    cluttered image gives a narrow basin."""
+
+    def __init__(self, robot, T_true):
+        self.robot, self.T_true, self.cfg = robot, T_true, OutlineConfig(start_depth_scales=(0.9, 1.1), start_rotations_deg=(8.0,))
+
+    def align(self, T, joints, images, intr, rounds=None, uncertainty=True, require_gain=True):
+        deg = np.degrees(Rotation.from_matrix(T[:3, :3] @ self.T_true[:3, :3].T).magnitude())
+        return T, {"edge_share_after": max(0.0, 1.0 - deg / 20.0)}
+
+
+def test_a_start_turned_across_the_view_is_replaced_by_a_turned_one(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    # the keypoint estimate: the truth turned 14 deg about the camera's y axis through the robot
+    T0 = start_poses(T_true, robot_centre(panda, ep.joints), (), (14.0,))[3][1]
+    aligner = _EdgesNearTheTruth(panda, T_true)
+    rot = lambda T: episode_errors(T, T_true, panda, ep.joints)["rotation_deg"]  # noqa: E731
+    # one step: the turn back by 8 deg wins (6 deg left)
+    aligner.cfg.start_climb_steps = 0
+    records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, lambda T: 1.0)
+    assert len(records) == 1 + 2 + 4 and [r["chosen"] for r in records].count(True) == 1
+    assert next(r for r in records if r["chosen"])["start"] == "turned -8 deg about camera y"
+    assert abs(rot(T) - 6.0) < 0.2
+    # climbing on from the winner: a second turn back (2 deg left), then nothing gains
+    aligner.cfg.start_climb_steps = 2
+    records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, lambda T: 1.0)
+    assert len(records) == 1 + 2 + 4 + 4 + 4
+    assert next(r for r in records if r["chosen"])["start"] == "turned -8 deg about camera y, then turned -8 deg about camera y"
+    assert abs(rot(T) - 2.0) < 0.2
+    # a turned start that explains the detections clearly worse does not win
+    records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, lambda T: 1.0 if np.allclose(T, T0) else 0.9)
+    assert records[0]["chosen"] and np.allclose(T, T0) and len(records) == 1 + 2 + 4
+
+
+def test_turned_starts_keep_the_robot_centre_in_place():
+    T0 = np.eye(4)
+    T0[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+    T0[:3, 3] = [0.1, -0.05, 1.2]
+    centre = np.array([0.05, 0.0, 0.4])
+    starts = start_poses(T0, centre, (0.9,), (5.0,))
+    assert [d["start"] for d, _ in starts] == ["keypoints", "depth x0.9"] + [f"turned {a} deg about camera {ax}" for ax in "xy" for a in ("+5", "-5")]
+    c_cam = T0[:3, :3] @ centre + T0[:3, 3]
+    for desc, T in starts[2:]:
+        assert np.allclose(T[:3, :3] @ centre + T[:3, 3], c_cam)  # turned about the centre
+        turn = Rotation.from_matrix(T[:3, :3] @ T0[:3, :3].T).as_rotvec()
+        axis = np.eye(3)["xy".index(desc["axis"])]
+        assert np.allclose(turn, np.radians(desc["rotation_deg"]) * axis)
+    assert np.allclose(starts[1][1][:3, 3], 0.9 * T0[:3, 3]) and np.allclose(starts[1][1][:3, :3], T0[:3, :3])
+
+
 def test_other_starts_are_skipped_only_when_none_could_win(episode_dir, panda):
     ep = load_episode(episode_dir, panda.joint_names)
     T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
@@ -194,7 +250,7 @@ def test_other_starts_are_skipped_only_when_none_could_win(episode_dir, panda):
     _, record = align_outline(ep, panda, T_true, OutlineConfig(bootstrap=0, rounds=4, start_min_edge_gain=1.0), agreement)
     starts = record["starts"]
     assert record["start"] == "keypoints" and "skipped" not in starts[0]
-    assert len(starts) == 7 and all("skipped" in r and "edge_share" not in r for r in starts[1:])
+    assert len(starts) == 1 + 6 + 2 * 4 and all("skipped" in r and "edge_share" not in r for r in starts[1:])
     # a margin it can clear: every start is aligned and scored
     _, record = align_outline(ep, panda, T_true, OutlineConfig(bootstrap=0, rounds=4, start_min_edge_gain=0.0), agreement)
     assert not any("skipped" in r for r in record["starts"])

@@ -282,6 +282,20 @@ def test_settings_set_an_optional_number():
         apply_overrides(CalibrationConfig(), {"keypoint_shrink": "a lot"})
 
 
+def test_settings_set_a_list_of_any_length_where_the_field_takes_one():
+    from ctrnetx.errors import InputError
+    from ctrnetx.overrides import apply_overrides
+    from ctrnetx.pipeline.calibrate import CalibrationConfig
+
+    cfg = CalibrationConfig()
+    assert apply_overrides(cfg, {"outline_start_rotations_deg": []}).outline_start_rotations_deg == ()
+    assert apply_overrides(cfg, {"outline_start_rotations_deg": [3, 6, 9]}).outline_start_rotations_deg == (3.0, 6.0, 9.0)
+    with pytest.raises(InputError, match=r"outline_start_rotations_deg\[1\] must be a number"):
+        apply_overrides(cfg, {"outline_start_rotations_deg": [3, "wide"]})
+    with pytest.raises(InputError, match="must be a list"):
+        apply_overrides(cfg, {"outline_start_rotations_deg": 4})
+
+
 def test_full_view_camera_sees_every_point_even_when_sampling_fails(panda):
     from ctrnetx.data.scenes import _inside, _project, camera_full
     from ctrnetx.geometry.intrinsics import Intrinsics

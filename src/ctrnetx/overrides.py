@@ -16,7 +16,10 @@ import yaml
 from ctrnetx.errors import InputError
 
 
-def _coerce(current, value, where: str):
+def _coerce(current, value, where: str, any_length: bool = False):
+    """`value` checked against the kind of `current`; a tuple field typed `tuple[X, ...]`
+    (`any_length`) takes a list of any length, coerced like the field's first element (numbers
+    when the field is empty)."""
     if isinstance(current, bool):
         if not isinstance(value, bool):
             raise InputError(f"setting {where} must be true or false, got {value!r}")
@@ -27,6 +30,11 @@ def _coerce(current, value, where: str):
         if isinstance(current, int) and not float(value).is_integer():
             raise InputError(f"setting {where} must be a whole number, got {value!r}")
         return type(current)(value)
+    if isinstance(current, tuple) and any_length:
+        if not isinstance(value, (list, tuple)):
+            raise InputError(f"setting {where} must be a list, got {value!r}")
+        like = current[0] if current else 0.0
+        return tuple(_coerce(like, v, f"{where}[{i}]") for i, v in enumerate(value))
     if isinstance(current, tuple):
         if not isinstance(value, (list, tuple)) or len(value) != len(current):
             raise InputError(f"setting {where} must be a list of {len(current)} values, got {value!r}")
@@ -58,7 +66,7 @@ def apply_overrides(cfg, overrides: dict, where: str = "", locked: tuple[str, ..
         if dataclasses.is_dataclass(current):
             changes[key] = apply_overrides(current, value, name)
         else:
-            changes[key] = _coerce(current, value, name)
+            changes[key] = _coerce(current, value, name, any_length=", ...]" in types[key])
     return dataclasses.replace(cfg, **changes)
 
 

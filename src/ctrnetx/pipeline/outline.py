@@ -69,13 +69,22 @@ class OutlineConfig:
     # factors (depth is the weakest direction of a PnP on a small robot), each aligned briefly.
     # Empty: the keypoint estimate only.
     start_depth_scales: tuple[float, ...] = (0.7, 0.8, 0.9, 1.1, 1.25, 1.4)
+    # ... and the keypoint estimate turned by these angles (deg, each with both signs) about the
+    # camera's x and y axes through the robot's centre: what a PnP on biased detections of a
+    # distant robot confuses with a shift (a turn across the viewing ray; bas-relief ambiguity),
+    # and what the outline alignment, a local search, does not undo from much more than a few
+    # degrees. Empty: no turned starts.
+    start_rotations_deg: tuple[float, ...] = (4.0, 8.0)
+    # when another start wins, turn on from it (the same turns) up to this many times while that
+    # gains edges by the margin below
+    start_climb_steps: int = 2
     start_rounds: int = 6
     start_frames: int = 10
     # another start replaces the keypoint estimate only with this much more of its outline on
     # edges (share) ... and no more than this much less keypoint agreement (share of inliers):
     # in clutter a wrong pose finds edges too, but it does not also explain the detections
     start_min_edge_gain: float = 0.02
-    start_max_agreement_loss: float = 0.02
+    start_max_agreement_loss: float = 0.03
     # the full alignment from a winner other than the keypoint estimate starts from its briefly
     # aligned pose, with the search radius starting here instead of at search_start_px
     start_search_px: float = 6.0
@@ -396,9 +405,40 @@ def episode_frames(episode: Episode, frames: list[int]) -> list[np.ndarray]:
     return images
 
 
+def robot_centre(robot: Robot, joints: np.ndarray) -> np.ndarray:
+    """Mean position `(3,)` (base frame, m) of the robot's link origins over configurations `joints (F, J)`."""
+    import torch
+
+    T = robot.forward_kinematics(torch.as_tensor(np.asarray(joints), dtype=torch.float64)).numpy()  # (F, L, 4, 4)
+    return T[..., :3, 3].reshape(-1, 3).mean(0)
+
+
+def start_poses(T0: np.ndarray, centre_base: np.ndarray, depth_scales, rotations_deg) -> list[tuple[dict, np.ndarray]]:
+    """Starts for the alignment (`choose_start`): `T0 (4, 4)` itself, its translation scaled by
+    each of `depth_scales`, and it turned by each of `rotations_deg` (both signs) about the
+    camera's x and y axes through the robot's centre `centre_base (3,)` (base frame). Each start
+    is `(description, pose)`; the description names it and gives the change."""
+    out = [({"start": "keypoints", "depth_scale": 1.0}, T0.copy())]
+    for f in depth_scales:
+        T = T0.copy()
+        T[:3, 3] *= f
+        out.append(({"start": f"depth x{f:g}", "depth_scale": f}, T))
+    c = T0[:3, :3] @ centre_base + T0[:3, 3]  # the robot's centre in the camera frame
+    for a in rotations_deg:
+        for axis, name in ((0, "x"), (1, "y")):
+            for sign in (1.0, -1.0):
+                R = Rotation.from_rotvec(np.radians(sign * a) * np.eye(3)[axis]).as_matrix()
+                T = T0.copy()
+                T[:3, :3] = R @ T0[:3, :3]
+                T[:3, 3] = R @ (T0[:3, 3] - c) + c
+                out.append(({"start": f"turned {sign * a:+g} deg about camera {name}", "rotation_deg": sign * a, "axis": name}, T))
+    return out
+
+
 def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, keypoint_agreement: Callable[[np.ndarray], float]) -> tuple[list[dict], np.ndarray]:
     """Where to start the alignment: the keypoint estimate `T0 (4, 4)` or, when it is clearly
-    worse, one of its depth-scaled variants (`OutlineConfig.start_depth_scales`).
+    worse, one of its variants (`start_poses`: scaled in depth by `OutlineConfig.start_depth_scales`,
+    turned by `start_rotations_deg`).
 
     Each start is aligned briefly (`start_rounds`) on `images` / `joints (F, J)` (a few
     configurations). A start other than `T0` wins only when its outline lies on edges clearly
@@ -411,22 +451,36 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     briefly aligned pose (unused when the keypoint estimate wins: its full alignment starts
     from `T0` itself)."""
     c = aligner.cfg
-    starts = [("keypoints", 1.0)] + [(f"depth x{f:g}", f) for f in c.start_depth_scales]
+    starts = start_poses(T0, robot_centre(aligner.robot, joints), c.start_depth_scales, c.start_rotations_deg)
     records, poses = [], []
-    for name, factor in starts:
+    for desc, T in starts:
         if records and records[0]["edge_share"] + c.start_min_edge_gain > 1.0:
             # no other start can beat the keypoint estimate by the margin: a share is at most 1
-            records.append({"start": name, "depth_scale": factor, "skipped": "the keypoint estimate's outline already lies on edges", "chosen": False})
+            records.append({**desc, "skipped": "the keypoint estimate's outline already lies on edges", "chosen": False})
             poses.append(None)
             continue
-        T = T0.copy()
-        T[:3, 3] *= factor
         Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
         poses.append(Ta)
-        records.append({"start": name, "depth_scale": factor, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False})
+        records.append({**desc, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False})
     ref = records[0]
     eligible = [k for k, r in enumerate(records[1:], 1) if "skipped" not in r and r["edge_share"] >= ref["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
     best = max(eligible, key=lambda k: records[k]["edge_share"]) if eligible else 0
+    centre = robot_centre(aligner.robot, joints)
+    for step in range(c.start_climb_steps if best and c.start_rotations_deg else 0):
+        # another start won: turn on from it while that still gains edges (a local search over
+        # the same turns, each judged against the keypoint estimate's agreement as above)
+        top = records[best]
+        more = []
+        for desc, T in start_poses(poses[best], centre, (), c.start_rotations_deg)[1:]:
+            Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
+            r = {**desc, "start": f"{top['start']}, then {desc['start']}", "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False}
+            more.append((r, Ta))
+        ok = [k for k, (r, _) in enumerate(more) if r["edge_share"] >= top["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
+        records += [r for r, _ in more]
+        poses += [T for _, T in more]
+        if not ok:
+            break
+        best = len(records) - len(more) + max(ok, key=lambda k: more[k][0]["edge_share"])
     records[best]["chosen"] = True
     return records, poses[best]
 
@@ -444,7 +498,7 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     try:
         starts = None
         other_start = False
-        if keypoint_agreement is not None and cfg.start_depth_scales:
+        if keypoint_agreement is not None and (cfg.start_depth_scales or cfg.start_rotations_deg):
             few = representative_frames(episode.joints, cfg.start_frames)
             starts, T_start = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few), episode.intrinsics, keypoint_agreement)
             other_start = not starts[0]["chosen"]
