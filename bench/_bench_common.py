@@ -44,7 +44,7 @@ def _cache_key(model_path: str | None, episode_dir: str, cfg: CalibrationConfig)
     path = model_path or default_model_path()
     with open(path, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()[:16]
-    fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}"
+    fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}" + (f"|{cfg.detect_input_scale:g}" if cfg.detect_input_scale != 1.0 else "")
     return hashlib.sha256(fields.encode()).hexdigest()[:20]
 
 

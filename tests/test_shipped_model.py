@@ -56,3 +56,36 @@ def test_shipped_model_detects_and_calibrates_a_full_view_episode(tmp_path, pand
     ref, _ = project_with_depth(T_true, ep.intrinsics.K, kp3d)
     used, uv = cal.used, cal.uv
     assert np.median(np.linalg.norm(uv - ref, axis=-1)[used]) < 10.0
+
+
+def test_a_larger_network_input_still_gives_keypoints_in_image_pixels(tmp_path, panda):
+    """`detect_input_scale` changes only the network's input size: the detections stay in the
+    original image's pixels (near the truth at either size) and the network sees 384x288 for a
+    320x240 image at 1.5."""
+    import dataclasses
+
+    import numpy as np
+
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.data.io import read_image
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.eval.episode_eval import load_ground_truth
+    from ctrnetx.geometry.intrinsics import project_with_depth
+    from ctrnetx.pipeline.detect import detect, network_input_size
+
+    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 4), p_episode_partial=0.0)
+    generate(SynthJob(str(tmp_path), 1, seed=7, workers=1), cfg, progress=False)
+    ep_dir = str(tmp_path / "episodes" / "episode_00000")
+    ep = load_episode(ep_dir, panda.joint_names)
+    model = load_model().eval()
+    assert network_input_size(model, 320, 240) == (256, 192)
+    assert network_input_size(model, 320, 240, 1.5) == (384, 288)
+    images = [read_image(ep.image_path(i)) for i in range(len(ep))]
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
+    ref, _ = project_with_depth(np.asarray(load_ground_truth(ep_dir)["T_cam_base"]), ep.intrinsics.K, kp3d)
+    for scale in (1.0, 1.5):
+        det = detect(model, images, "dark", scale)
+        ok = det.confidence >= 0.1  # the pipeline's confidence threshold
+        assert ok.sum() >= 12, (scale, ok.sum())
+        # pixels mapped back wrongly (network-input pixels) would be off by a fifth of the image
+        assert np.median(np.linalg.norm(det.uv - ref, axis=-1)[ok]) < 25.0, scale

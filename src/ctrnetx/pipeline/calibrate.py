@@ -37,6 +37,10 @@ class CalibrationConfig:
     mode: str = "batch"
     visibility: str = "builtin"
     decoder: str = "dark"
+    # network input size relative to the model's training size (each side; 1: the training pixel
+    # count at the image's aspect ratio). Larger inputs gave closer detections on panda_1 but a
+    # worse keypoint estimate (README, outline starts): 1 stays the default
+    detect_input_scale: float = 1.0
     part_threshold: float = 0.5
     confidence_threshold: float = 0.1  # chosen on tuning episodes (seeds 2001, 2002), not the benchmark sets
     reprojection_threshold: float = 0.04  # RANSAC / re-selection radius, fraction of the image diagonal (tuned likewise)
@@ -172,7 +176,7 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
                     f"{intr.width}x{intr.height}; fix camera.json or the images"
                 )
             imgs.append(img)
-        d = detect(model, imgs, cfg.decoder)
+        d = detect(model, imgs, cfg.decoder, cfg.detect_input_scale)
         if part_classifier is not None:
             prob = part_classifier.predict(imgs)
             names = part_classifier.cfg.part_names

@@ -26,12 +26,12 @@ class Detections:
     mask_prob: np.ndarray
 
 
-def network_input_size(model: KeypointNet, width: int, height: int) -> tuple[int, int]:
-    """Input size for an image of `width` x `height`: the training pixel count, the image's aspect
-    ratio, both sides multiples of 32."""
+def network_input_size(model: KeypointNet, width: int, height: int, scale: float = 1.0) -> tuple[int, int]:
+    """Input size for an image of `width` x `height`: the training pixel count (each side times
+    `scale`), the image's aspect ratio, both sides multiples of 32."""
     cfg = model.cfg
     area = cfg.input_width * cfg.input_height
-    s = np.sqrt(area / (width * height))
+    s = scale * np.sqrt(area / (width * height))
     return max(32, int(round(width * s / 32)) * 32), max(32, int(round(height * s / 32)) * 32)
 
 
@@ -43,10 +43,11 @@ def prepare(images: list[np.ndarray], size: tuple[int, int]) -> torch.Tensor:
 
 
 @torch.no_grad()
-def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark") -> Detections:
-    """Detect keypoints on RGB images of one size `(H, W, 3)` uint8."""
+def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0) -> Detections:
+    """Detect keypoints on RGB images of one size `(H, W, 3)` uint8, at the network input size
+    of `network_input_size(..., input_scale)`."""
     h, w = images[0].shape[:2]
-    size = network_input_size(model, w, h)
+    size = network_input_size(model, w, h, input_scale)
     out = inference_model(model)(prepare(images, size))
     codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     uv, conf = codec.decode(out.heatmaps, decoder)
