@@ -446,12 +446,16 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
     `start_max_agreement_loss` less); among those, the highest edge share wins. When the keypoint
     estimate's share is within that margin of 1, no other start can win and the others are
-    skipped (their records say so). Returns one
+    skipped (their records say so). When another start wins, the turns are tried again from its
+    briefly aligned pose, up to `start_climb_steps` times, while one gains `start_min_edge_gain`
+    over the current winner (with the same agreement rule); those records are named
+    "WINNER, then TURN". Returns one
     record per start (the keypoint estimate first; `chosen` marks the winner) and the winner's
     briefly aligned pose (unused when the keypoint estimate wins: its full alignment starts
     from `T0` itself)."""
     c = aligner.cfg
-    starts = start_poses(T0, robot_centre(aligner.robot, joints), c.start_depth_scales, c.start_rotations_deg)
+    centre = robot_centre(aligner.robot, joints)
+    starts = start_poses(T0, centre, c.start_depth_scales, c.start_rotations_deg)
     records, poses = [], []
     for desc, T in starts:
         if records and records[0]["edge_share"] + c.start_min_edge_gain > 1.0:
@@ -465,8 +469,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     ref = records[0]
     eligible = [k for k, r in enumerate(records[1:], 1) if "skipped" not in r and r["edge_share"] >= ref["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
     best = max(eligible, key=lambda k: records[k]["edge_share"]) if eligible else 0
-    centre = robot_centre(aligner.robot, joints)
-    for step in range(c.start_climb_steps if best and c.start_rotations_deg else 0):
+    for _ in range(c.start_climb_steps if best and c.start_rotations_deg else 0):
         # another start won: turn on from it while that still gains edges (a local search over
         # the same turns, each judged against the keypoint estimate's agreement as above)
         top = records[best]
