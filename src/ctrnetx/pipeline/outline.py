@@ -455,35 +455,42 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     from `T0` itself)."""
     c = aligner.cfg
     centre = robot_centre(aligner.robot, joints)
-    starts = start_poses(T0, centre, c.start_depth_scales, c.start_rotations_deg)
+
+    def scored(desc: dict, T: np.ndarray) -> tuple[dict, np.ndarray]:
+        """The start `T` aligned briefly, and its record."""
+        Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
+        return {**desc, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False}, Ta
+
+    def beats(r: dict, top: dict) -> bool:
+        """More of the outline on edges than `top` by the margin, and the detections explained
+        about as well as by the keypoint estimate."""
+        return r["edge_share"] >= top["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= records[0]["keypoint_agreement"] - c.start_max_agreement_loss
+
     records, poses = [], []
-    for desc, T in starts:
+    for desc, T in start_poses(T0, centre, c.start_depth_scales, c.start_rotations_deg):
         if records and records[0]["edge_share"] + c.start_min_edge_gain > 1.0:
             # no other start can beat the keypoint estimate by the margin: a share is at most 1
             records.append({**desc, "skipped": "the keypoint estimate's outline already lies on edges", "chosen": False})
             poses.append(None)
             continue
-        Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
+        r, Ta = scored(desc, T)
+        records.append(r)
         poses.append(Ta)
-        records.append({**desc, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False})
-    ref = records[0]
-    eligible = [k for k, r in enumerate(records[1:], 1) if "skipped" not in r and r["edge_share"] >= ref["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
+    eligible = [k for k, r in enumerate(records[1:], 1) if "skipped" not in r and beats(r, records[0])]
     best = max(eligible, key=lambda k: records[k]["edge_share"]) if eligible else 0
     for _ in range(c.start_climb_steps if best and c.start_rotations_deg else 0):
         # another start won: turn on from it while that still gains edges (a local search over
         # the same turns, each judged against the keypoint estimate's agreement as above)
         top = records[best]
-        more = []
+        first = len(records)
         for desc, T in start_poses(poses[best], centre, (), c.start_rotations_deg)[1:]:
-            Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
-            r = {**desc, "start": f"{top['start']}, then {desc['start']}", "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False}
-            more.append((r, Ta))
-        ok = [k for k, (r, _) in enumerate(more) if r["edge_share"] >= top["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= ref["keypoint_agreement"] - c.start_max_agreement_loss]
-        records += [r for r, _ in more]
-        poses += [T for _, T in more]
+            r, Ta = scored({**desc, "start": f"{top['start']}, then {desc['start']}"}, T)
+            records.append(r)
+            poses.append(Ta)
+        ok = [k for k in range(first, len(records)) if beats(records[k], top)]
         if not ok:
             break
-        best = len(records) - len(more) + max(ok, key=lambda k: more[k][0]["edge_share"])
+        best = max(ok, key=lambda k: records[k]["edge_share"])
     records[best]["chosen"] = True
     return records, poses[best]
 
