@@ -375,3 +375,33 @@ def test_joint_sampler_never_returns_an_implausible_draw(panda):
     impossible = JointSamplingConfig(min_link_gap_m=10.0)  # no pose keeps links 10 m apart
     with pytest.raises(RuntimeError, match="no plausible joint vector"):
         sample_joints(panda, np.random.default_rng(0), impossible, tries=5)
+
+
+def test_mounted_plates_show_as_the_flange_in_the_robot_mask(tmp_path, panda):
+    """A plate on the flange (`p_tool_attachment`) is rendered and labelled as the flange link;
+    without it the flange (which has no mesh of its own) has no pixels."""
+    flange = panda.link_index(panda.flange_link) + 1  # seg stores link index + 1
+
+    def flange_pixels(p: float) -> list[int]:
+        cfg = config_from_options("partial", 160, 120, 5)
+        ap = cfg.randomization.appearance
+        ap.p_tool_attachment, ap.p_stand_in_tool, ap.p_hide_tool = p, 0.0, 0.0
+        cfg.randomization.camera.p_partial_aim_tool = 1.0  # close-ups of the hand
+        out = str(tmp_path / f"p{p}")
+        generate(SynthJob(out, 6, seed=4, workers=1), cfg, progress=False)
+        return [int((read_mask(frame_paths(out, i)[1]) == flange).sum()) for i in range(6)]
+
+    assert sum(flange_pixels(0.0)) == 0
+    assert sum(px > 20 for px in flange_pixels(1.0)) >= 3
+
+
+def test_board_images_are_two_toned_patterns():
+    from ctrnetx.render.randomize import board_image
+
+    for seed in range(6):
+        img = board_image(np.random.default_rng(seed), 96, 64)
+        grey = img.mean(-1)
+        dark = grey < 128
+        assert img.shape == (64, 96, 3) and img.dtype == np.uint8
+        assert 0.05 < dark.mean() < 0.8  # a pattern, not a blank or a black plate
+        assert len(np.unique(grey)) == 2  # one ink, one paper

@@ -27,6 +27,7 @@ from ctrnetx.render.randomize import (
     Randomization,
     background_image,
     degrade_image,
+    board_image,
     list_photos,
     procedural_image,
     random_color,
@@ -76,7 +77,7 @@ class Scene:
     background: np.ndarray
     tool_mode: str  # "original", "none" or "stand_in"
     tool_opening: float
-    stand_in: list = field(default_factory=list)  # [(prop, T_flange_prop, rgba)]
+    stand_in: list = field(default_factory=list)  # [(prop, T_flange_prop, rgba, texture file or None)]
     table: Table | None = None
 
 
@@ -117,6 +118,9 @@ class SampleMaker:
         tex_rng = np.random.default_rng(12345)
         self.texture_images = [procedural_image(tex_rng, 128, 128) for _ in range(cfg.randomization.background.num_textures)]
         self.textures = [_texture_file(image, cfg.render.cache_dir) for image in self.texture_images]
+        board_rng = np.random.default_rng(54321)  # its own stream: the pool above stays as it was
+        n_boards = 12 if cfg.randomization.appearance.p_tool_attachment > 0 else 0
+        self.board_textures = [_texture_file(board_image(board_rng, 256, 192), cfg.render.cache_dir) for _ in range(n_boards)]
         # coarse meshes, posed per frame, for the robot's shadow on a table
         coarse = SilhouetteSettings(max_faces_per_mesh=cfg.render.coarse_max_faces, cache_dir=cfg.render.cache_dir)
         meshes = RobotMeshes(robot, coarse, [ln for ln in robot.link_names if robot.meshes(ln)])
@@ -227,7 +231,29 @@ class SampleMaker:
                 self.renderer.scale_prop(prop, half)
                 T = np.eye(4)
                 T[:3, 3] = offset
-                scene.stand_in.append((prop, T, color if rng.random() < 0.7 else (*random_color(rng), 1.0)))
+                scene.stand_in.append((prop, T, color if rng.random() < 0.7 else (*random_color(rng), 1.0), None))
+        if ap.p_tool_attachment > 0 and self.robot.flange_link and rng.random() < ap.p_tool_attachment:
+            scene.stand_in.append(self._tool_plate(rng))
+
+    def _tool_plate(self, rng: np.random.Generator) -> tuple:
+        """A plate on the flange (`AppearanceConfig.p_tool_attachment`): 4-16 x 4-14 cm, 3-12 mm
+        thick, 0-14 cm out along the flange axis and up to 6 cm off it, turned about the axis at
+        random and tilted 0-90 deg from facing along it; printed with a board pattern (half of the
+        plates), a procedural texture (a quarter) or plain. Returns a `Scene.stand_in` entry."""
+        from scipy.spatial.transform import Rotation
+
+        half = (rng.uniform(0.02, 0.08), rng.uniform(0.02, 0.07), rng.uniform(0.0015, 0.006))
+        prop = self.renderer.scale_prop(self.renderer.tool_plate, half)
+        T = np.eye(4)
+        tilt = np.radians(rng.uniform(0, 90)) * rng.choice([-1.0, 1.0])
+        T[:3, :3] = Rotation.from_euler("zx", [rng.uniform(0, 2 * np.pi), tilt]).as_matrix()
+        T[:3, 3] = [rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), rng.uniform(0.0, 0.14)]
+        u = rng.random()
+        if u < 0.5:
+            return prop, T, (1.0, 1.0, 1.0, 1.0), self.board_textures[int(rng.integers(len(self.board_textures)))]
+        if u < 0.75:
+            return prop, T, (*random_color(rng), 1.0), self.textures[int(rng.integers(len(self.textures)))]
+        return prop, T, (*random_color(rng), 1.0), None
 
     def _place_clutter(self, rng: np.random.Generator, scene: Scene, robot_pts: np.ndarray) -> None:
         cl = self.cfg.randomization.clutter
@@ -278,8 +304,8 @@ class SampleMaker:
         T_base_link = self._link_poses(q, extra)
         if scene.stand_in:
             T_flange = T_base_link[0, self.robot.link_index(self.robot.flange_link)].numpy()
-            for prop, T_fp, rgba in scene.stand_in:
-                self.renderer.attach_tool_part(prop, T_flange @ T_fp, self.robot.flange_link, rgba)
+            for prop, T_fp, rgba, texture in scene.stand_in:
+                self.renderer.attach_tool_part(prop, T_flange @ T_fp, self.robot.flange_link, rgba, texture)
         total_px = self._part_areas(scene)
         out = self.renderer.render(scene.intr, scene.T_cam_base, scene.light)
         out = composite(out, scene.background)

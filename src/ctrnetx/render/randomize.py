@@ -26,6 +26,11 @@ class AppearanceConfig:
     p_hide_tool: float = 0.15  # robot without its gripper
     p_stand_in_tool: float = 0.35  # gripper replaced by random boxes / cylinders (other grippers)
     tool_opening: Range = (0.0, 0.04)  # value of the tool's joints (m), e.g. Panda finger opening
+    # chance of a plate mounted on the flange next to whatever tool is there (a calibration board,
+    # a bracket, a wrist camera's mount): flat, 4-16 cm, often printed with a board pattern
+    # (`board_image`). It hides the hand and the last links in part, as such mounts do. 0: none
+    # (and no extra random draw, so a seed gives the scenes it gave before).
+    p_tool_attachment: float = 0.0
 
 
 @dataclass
@@ -119,6 +124,33 @@ def _ramp(h: int, w: int, angle: float) -> np.ndarray:
     x = np.arange(w, dtype=np.float32) * np.float32(np.cos(angle) / max(h, w))
     y = np.arange(h, dtype=np.float32) * np.float32(np.sin(angle) / max(h, w))
     return y[:, None] + x[None, :]
+
+
+def board_image(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A printed target `(H, W, 3)` uint8 as labs mount on robots: a checkerboard, a grid of
+    random binary markers or a grid of dots, dark on a light margin."""
+    dark = np.array(random_color(rng) * 0.25 * 255, np.float32)
+    light = np.array(255 - random_color(rng) * 40, np.float32)
+    img = np.empty((height, width, 3), np.float32)
+    img[:] = light
+    margin = int(rng.integers(0, max(1, min(width, height) // 8)))
+    inner = img[margin : height - margin, margin : width - margin]
+    h, w = inner.shape[:2]
+    rows, cols = int(rng.integers(3, 10)), int(rng.integers(3, 12))
+    gy, gx = np.mgrid[0:h, 0:w]
+    cy, cx = gy * rows // max(h, 1), gx * cols // max(w, 1)
+    kind = rng.random()
+    if kind < 0.5:
+        inner[(cy + cx) % 2 == 0] = dark
+    elif kind < 0.8:
+        bits = rng.random((rows, cols)) < 0.5
+        bits[[0, -1], :] = True
+        bits[:, [0, -1]] = True
+        inner[bits[cy, cx]] = dark
+    else:
+        fy, fx = (gy * rows / max(h, 1)) % 1 - 0.5, (gx * cols / max(w, 1)) % 1 - 0.5
+        inner[fy**2 + fx**2 < rng.uniform(0.04, 0.12)] = dark
+    return img.astype(np.uint8)
 
 
 def procedural_image(rng: np.random.Generator, width: int, height: int) -> np.ndarray:

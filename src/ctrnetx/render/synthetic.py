@@ -157,7 +157,9 @@ class SyntheticRenderer:
         shapes = ["box", "sphere", "cylinder"]
         for k in range(num_props):
             self.props.append(self._make_prop(shapes[k % 3], (0.05, 0.05, 0.05)))
+        # a stand-in gripper (body and two fingers) and a plate mounted beside the tool
         self.tool_parts: list[_Prop] = [self._make_prop(shapes[k % 2 * 2], (0.03, 0.03, 0.03)) for k in range(3)]
+        self.tool_plate: _Prop = self._make_prop("box", (0.05, 0.05, 0.003))
         self._tool_seg: dict[int, int] = {}  # prop body -> robot link index it is rendered as
         self.hide_all_props()
 
@@ -174,7 +176,7 @@ class SyntheticRenderer:
         return _Prop(body, shape)
 
     def hide_all_props(self) -> None:
-        for prop in [*self.props, *self.tool_parts]:
+        for prop in [*self.props, *self.tool_parts, self.tool_plate]:
             self.place_prop(prop, None)
         self._tool_seg.clear()
 
