@@ -16,6 +16,7 @@ from ctrnetx.pipeline.outline import (
     choose_start,
     distinct_configurations,
     episode_frames,
+    image_gradient,
     nearest_edges,
     representative_frames,
     robot_centre,
@@ -283,3 +284,27 @@ def test_small_moves_reproject_the_last_outline_instead_of_rendering_again(episo
         assert aligner.renders == 2 and X2 is X and X3 is not X
     finally:
         aligner.close()
+
+
+def test_the_keep_rule_counts_edges_at_the_alignments_precision(episode_dir, panda):
+    """Within the final search radius (3 px) a pose 2 px off finds as many edges as the truth;
+    within `keep_within_px` (1 px) it finds clearly fewer, and that share decides the keep."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T_off = T_true.copy()
+    T_off[0, 3] += 2.0 * T_true[2, 3] / ep.intrinsics.fx  # about 2 px to the side
+    frames = representative_frames(ep.joints, 40)
+    images = episode_frames(ep, frames)
+    cfg = OutlineConfig(bootstrap=0)
+    aligner = OutlineAligner(panda, cfg)
+    try:
+        s = ep.intrinsics.width / 320
+        grads = [image_gradient(img, cfg.image_blur_px * s) for img in images]
+        share = lambda T, px: aligner.edge_share(T, ep.joints[frames], grads, ep.intrinsics, px * s)  # noqa: E731
+        assert abs(share(T_true, 3.0) - share(T_off, 3.0)) < 0.02
+        assert share(T_true, cfg.keep_within_px) > share(T_off, cfg.keep_within_px) + 0.08
+        T, record = aligner.align(T_off, ep.joints[frames], images, ep.intrinsics, uncertainty=False)
+    finally:
+        aligner.close()
+    assert record["kept"] and record["edge_share_within_keep_px_after"] > record["edge_share_within_keep_px_before"] + 0.08
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.5 * np.linalg.norm(T_off[:3, 3] - T_true[:3, 3])

@@ -65,6 +65,9 @@ class CalibrationConfig:
     # turned starts for the outline alignment (deg about the camera's x and y axes through the
     # robot's centre, both signs; `OutlineConfig.start_rotations_deg`); empty: depth-scaled starts only
     outline_start_rotations_deg: tuple[float, ...] = (4.0, 8.0)
+    # the episode alignment is kept only when no less of its outline has an edge within this
+    # radius (px at 320 px width) than at its start (`OutlineConfig.keep_within_px`)
+    outline_keep_within_px: float = 1.0
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -530,7 +533,7 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     several starts first."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
-    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg))
+    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px)
     T, record = align_outline(episode, robot, T_keypoints, ocfg, keypoint_agreement)
     dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
     dr = _angle_deg(T[:3, :3], T_keypoints[:3, :3])

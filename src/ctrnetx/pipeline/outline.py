@@ -65,6 +65,12 @@ class OutlineConfig:
     # the ratio error / spread there has median 4.7)
     sigma_scale: float = 5.0
     min_edge_share: float = 0.5  # below this share of the outline on edges the result is doubtful
+    # The episode alignment is kept only when at least as much of its outline lies on edges as at
+    # its start, counting edges within this radius (px) of the outline: the final search radius
+    # (search_end_px) would be too lenient, since in a textured scene a pose a few pixels off
+    # finds an edge within 3 px about as often as the right one (a tuning episode: 0.928 against
+    # 0.927 at 3 px, 0.807 against 0.897 at 1 px, the pose 88 mm off against 2 mm).
+    keep_within_px: float = 1.0
     # Several starts (`choose_start`): the keypoint estimate with its translation scaled by these
     # factors (depth is the weakest direction of a PnP on a small robot), each aligned briefly.
     # Empty: the keypoint estimate only.
@@ -315,8 +321,9 @@ class OutlineAligner:
         (defaults: the config's). Returns the pose and a record:
         frames, outline samples and how many found an edge, the share of samples on an edge before
         / after, the frame- and link-bootstrap 1-sigma (when `uncertainty`), whether the result
-        was kept (with `require_gain` the share must not drop; else only enough edges are
-        needed), seconds."""
+        was kept (with `require_gain` the share of samples with an edge within `keep_within_px`
+        must not drop, and the record has it before / after; else only enough edges are needed),
+        seconds."""
         t0 = time.perf_counter()
         c = self.cfg
         rounds = c.rounds if rounds is None else rounds
@@ -325,6 +332,8 @@ class OutlineAligner:
         grads = [image_gradient(img, c.image_blur_px * s) for img in images]
         final_px = c.search_end_px * s
         before = self.edge_share(T0, joints, grads, intr, final_px) if require_gain or uncertainty else float("nan")
+        keep_px = c.keep_within_px * s
+        tight_before = self.edge_share(T0, joints, grads, intr, keep_px) if require_gain else float("nan")
         T = T0.copy()
         m = None
         for k in range(rounds):
@@ -335,7 +344,12 @@ class OutlineAligner:
             T = _solve(T, m, intr.K, c.loss_scale_px * s)
         after = self.edge_share(T, joints, grads, intr, final_px)
         record = {"frames": len(images), "edge_share_before": round(before, 4), "edge_share_after": round(after, 4), "points": int(len(m.points)) if m is not None else 0}
-        kept = m is not None and len(m.points) >= 12 and (after >= before or not require_gain)
+        gained = True
+        if require_gain:
+            tight_after = self.edge_share(T, joints, grads, intr, keep_px)
+            record["edge_share_within_keep_px_before"], record["edge_share_within_keep_px_after"] = round(tight_before, 4), round(tight_after, 4)
+            gained = tight_after >= tight_before
+        kept = m is not None and len(m.points) >= 12 and gained
         record["kept"] = bool(kept)
         if kept and uncertainty:
             record.update(self._bootstrap(T, m, intr.K, c.loss_scale_px * s))
