@@ -70,7 +70,8 @@ class OutlineConfig:
     # (search_end_px) would be too lenient, since in a textured scene a pose a few pixels off
     # finds an edge within 3 px about as often as the right one (tune_ep/1 with model v14: 0.928
     # against 0.925 at 3 px, 0.807 against 0.897 at 1 px, the pose 88 mm off against 2.2 mm).
-    # Both shares at the start are taken before the rounds, while its outline is still cached.
+    # Both shares at the start are taken before the rounds (afterwards the cached outlines are the
+    # result's, and the start would need new renders).
     keep_within_px: float = 1.0
     # Several starts (`choose_start`): the keypoint estimate with its translation scaled by these
     # factors (depth is the weakest direction of a PnP on a small robot), each aligned briefly.
