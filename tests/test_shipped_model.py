@@ -89,3 +89,56 @@ def test_a_larger_network_input_still_gives_keypoints_in_image_pixels(tmp_path, 
         assert ok.sum() >= 12, (scale, ok.sum())
         # pixels mapped back wrongly (network-input pixels) would be off by a fifth of the image
         assert np.median(np.linalg.norm(det.uv - ref, axis=-1)[ok]) < 25.0, scale
+
+
+def test_a_small_robot_is_detected_again_on_a_crop_and_mapped_back(tmp_path, panda):
+    """A full view shrunk to 0.4 of its size inside a grey frame: the robot spans less than
+    `ZoomConfig.below`, so `detect_zoomed` detects again on a crop around it; its keypoints are
+    in the full image's pixels and closer to the truth than the single pass's. A robot at the
+    size the network knows is left to the single pass."""
+    import dataclasses
+
+    import cv2
+    import numpy as np
+
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.data.io import read_image
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.eval.episode_eval import load_ground_truth
+    from ctrnetx.geometry.intrinsics import project_with_depth, rescale_pixels
+    from ctrnetx.pipeline.detect import ZoomConfig, detect, detect_zoomed, robot_box, zoom_window
+
+    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 4), p_episode_partial=0.0)
+    generate(SynthJob(str(tmp_path), 1, seed=7, workers=1), cfg, progress=False)
+    ep_dir = str(tmp_path / "episodes" / "episode_00000")
+    ep = load_episode(ep_dir, panda.joint_names)
+    model = load_model().eval()
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
+    ref, _ = project_with_depth(np.asarray(load_ground_truth(ep_dir)["T_cam_base"]), ep.intrinsics.K, kp3d)
+    images = [read_image(ep.image_path(i)) for i in range(len(ep))]
+    offset = np.array([150, 40])
+    small = []
+    for im in images:
+        canvas = np.full_like(im, 120)
+        canvas[offset[1] : offset[1] + 96, offset[0] : offset[0] + 128] = cv2.resize(im, (128, 96), interpolation=cv2.INTER_AREA)
+        small.append(canvas)
+    ref_small = rescale_pixels(ref, 0.4, 0.4) + offset
+    one = detect(model, small)
+    box = robot_box(one.mask_prob[0], 320, 240)
+    assert box is not None and zoom_window(box, 320, 240, ZoomConfig()) is not None, box
+    zoomed = detect_zoomed(model, small, zoom=ZoomConfig())
+
+    def median_error(det, truth):
+        ok = det.confidence >= 0.1
+        return float(np.median(np.linalg.norm(det.uv - truth, axis=-1)[ok]))
+
+    assert median_error(zoomed, ref_small) < 0.8 * median_error(one, ref_small)
+    assert median_error(zoomed, ref_small) < 8.0  # px in the full image (5.3 measured; one pass 10.2)
+    # the crop's mask lands where the robot is in the full frame
+    mask = zoomed.mask_prob[0] > 0.5
+    ys, xs = np.nonzero(mask)
+    gh, gw = mask.shape
+    assert offset[0] - 5 <= xs.mean() * 320 / gw <= offset[0] + 133 and offset[1] - 5 <= ys.mean() * 240 / gh <= offset[1] + 101
+    # the original frames: nothing to zoom, the same detections as one pass
+    full = detect_zoomed(model, images, zoom=ZoomConfig())
+    np.testing.assert_array_equal(full.uv, detect(model, images).uv)

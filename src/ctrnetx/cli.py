@@ -98,6 +98,7 @@ def calibrate_cmd(
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
     outline: bool = typer.Option(True, help="Align the robot's rendered outline with image edges after the keypoint PnP. batch: the episode pose on all configurations, from the better of several starts (about 20 s on 2 cores); single: each frame's pose on its own outline and keypoints together (about 0.2 s per frame on 2 cores)."),
     outline_starts: bool = typer.Option(True, help="batch: try copies of the keypoint estimate scaled in depth and turned across the view as starts for the outline alignment (about 8-20 s of it)."),
+    zoom: bool = typer.Option(True, help="Detect again on a crop around a robot that spans less than 40 % of the image (a far camera), so that the network sees it at the size it was trained on."),
     tool_part_check: bool = typer.Option(True, help="single, with the outline: also solve each frame without the keypoints of the part the tool is mounted on (a foreign tool) and keep whichever pose puts more of its outline on image edges."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
@@ -106,6 +107,8 @@ def calibrate_cmd(
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
     cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline, outline_starts=outline_starts, frame_without_tool_part=tool_part_check)
+    if not zoom:
+        cfg.detect_zoom_below = 0.0
     model_path = str(model) if model else None
     if adapt:
         model_path = _adapt_to_episode(episode, out / "adapt", model, adapt_steps) or model_path
@@ -159,6 +162,8 @@ def _print_calibration(res: dict) -> None:
         f"frames used {res['frames_used']}/{res['frames_total']}, keypoints used {res['keypoints_used']}, "
         f"reprojection error {rep.get('mean', float('nan')):.2f} px (mean)"
     )
+    if res.get("frames_zoomed"):
+        typer.echo(f"small robot: {res['frames_zoomed']} frame(s) detected again on a crop around it (--no-zoom: one pass)")
     if "outline" in res:
         o = res["outline"]
         chosen = next((r for r in o.get("starts", []) if r["chosen"]), None)

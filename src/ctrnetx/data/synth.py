@@ -153,7 +153,7 @@ class SampleMaker:
         """`T_cam_base` for `regime` from link origins `pts (L, 3)`; close-up partial views aim at
         the flange's origin (without a flange, `camera_partial`'s default: the last link's)."""
         if regime == "full":
-            return camera_full(pts, intr, rng)
+            return camera_full(pts, intr, rng, self.cfg.randomization.camera.full_fill)
         tool = pts[self.robot.link_index(self.robot.flange_link)] if self.robot.flange_link else None
         return camera_partial(pts, intr, rng, self.cfg.randomization.camera, tool)
 

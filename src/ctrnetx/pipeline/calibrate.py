@@ -24,7 +24,7 @@ from ctrnetx.geometry.intrinsics import in_image, project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model
-from ctrnetx.pipeline.detect import Detections, detect
+from ctrnetx.pipeline.detect import Detections, ZoomConfig, detect_zoomed
 from ctrnetx.pipeline.visibility import VisibilityDecision, decide, parse_source
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
@@ -41,6 +41,10 @@ class CalibrationConfig:
     # count at the image's aspect ratio). Larger inputs gave closer detections on panda_1 but a
     # worse keypoint estimate (README, outline starts): 1 stays the default
     detect_input_scale: float = 1.0
+    # detect again on a crop around a robot that spans less than this share of the image
+    # (`detect.ZoomConfig`; the network was trained on robots spanning about 35-90 % of it); 0:
+    # one pass. On far-camera episodes it brought the detections from 9.8 to 3.5 px (README)
+    detect_zoom_below: float = 0.4
     part_threshold: float = 0.5
     confidence_threshold: float = 0.1  # chosen on tuning episodes (seeds 2001, 2002), not the benchmark sets
     reprojection_threshold: float = 0.04  # RANSAC / re-selection radius, fraction of the image diagonal (tuned likewise)
@@ -179,14 +183,16 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
                     f"{intr.width}x{intr.height}; fix camera.json or the images"
                 )
             imgs.append(img)
-        d = detect(model, imgs, cfg.decoder, cfg.detect_input_scale)
+        zoom = ZoomConfig(below=cfg.detect_zoom_below) if cfg.detect_zoom_below > 0 else None
+        d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom)
         if part_classifier is not None:
             prob = part_classifier.predict(imgs)
             names = part_classifier.cfg.part_names
             d.part_prob = np.stack([prob[:, names.index(p)] if p in names else np.ones(len(imgs)) for p in model.cfg.part_names], 1)
         parts.append(d)
         bar.update(len(imgs))
-    return Detections(*(np.concatenate([getattr(d, f) for d in parts]) for f in ("uv", "confidence", "part_prob", "mask_prob")))
+    fields = ("uv", "confidence", "part_prob", "mask_prob", "zoomed")
+    return Detections(*(np.concatenate([getattr(d, f) for d in parts]) for f in fields))
 
 
 def _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px) -> PnPResult:
@@ -395,6 +401,7 @@ def calibrate_and_detections(episode: Episode, robot: Robot, model: KeypointNet,
         by_part = dict(zip(classifier.cfg.part_names, classifier.cfg.thresholds))
         thresholds = [by_part.get(p, 0.0) for p in model.cfg.part_names]
     cal = calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds, progress)
+    cal.summary["frames_zoomed"] = int(det.zoomed.sum()) if det.zoomed is not None else 0  # detected again on a crop around a small robot
     if cfg.refine and cal.T_cam_base is not None:
         from ctrnetx.pipeline.refine import RefineConfig, refine_pose
 

@@ -78,6 +78,8 @@ class ImageConfig:
 @dataclass
 class CameraConfig:
     hfov_deg: Range = (45.0, 95.0)
+    # full views (`scenes.camera_full`): the share of the image the robot's link origins span
+    full_fill: Range = (0.35, 0.9)
     aspect_jitter: float = 0.01  # fy / fx - 1
     principal_jitter: float = 0.04  # fraction of the image size
     # partial views (`scenes.camera_partial`): distance from the camera to the point it aims at (m)
