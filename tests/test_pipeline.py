@@ -215,3 +215,28 @@ def test_verdict_separates_consistent_from_self_contradicting_evidence(episode_d
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30, reprojection_threshold=0.5, outline=False))
     assert cal.summary["verdict"]["label"] in ("usable", "doubtful"), cal.summary["verdict"]
     assert cal.summary["verdict"]["reasons"]
+
+
+def test_zoom_window_frames_a_small_robot_and_leaves_cut_off_or_large_ones():
+    """`robot_box` reads the mask at heatmap resolution into image pixels; `zoom_window` crops a
+    small, whole robot at the image's aspect ratio with the box at `target` of the crop, inside
+    the image, and returns None for a robot that reaches the image's edge or is large already."""
+    from ctrnetx.pipeline.detect import ZoomConfig, robot_box, zoom_window
+
+    mask = np.zeros((48, 64), np.float32)
+    mask[20:30, 30:40] = 0.9  # cells 30..39 x 20..29: 5 px per cell in a 320x240 image
+    box = robot_box(mask, 320, 240)
+    assert np.allclose(box, (150, 100, 200, 150), atol=1.0), box
+    assert robot_box(np.zeros((48, 64)), 320, 240) is None
+    cfg = ZoomConfig()
+    x0, y0, w, h = zoom_window(box, 320, 240, cfg)
+    assert abs(w / h - 320 / 240) < 0.02
+    assert 0 <= x0 <= 150 and 200 <= x0 + w <= 320 and 0 <= y0 <= 100 and 150 <= y0 + h <= 240
+    assert abs(max(50 / w, 50 / h) - cfg.target) < 0.02  # the box fills `target` of the crop
+    # a box near a corner: the crop moves inside the image rather than past its edge
+    x0, y0, w, h = zoom_window((10, 8, 60, 58), 320, 240, cfg)
+    assert x0 == 0 and y0 == 0
+    assert zoom_window((0, 100, 50, 150), 320, 240, cfg) is None  # touches the left edge: cut off
+    assert zoom_window((60, 40, 260, 200), 320, 240, cfg) is None  # spans 67 % already
+    tiny = zoom_window((158, 118, 162, 122), 320, 240, cfg)
+    assert tiny[2] == round(320 / cfg.max_zoom)  # at most max_zoom closer

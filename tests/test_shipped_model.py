@@ -95,7 +95,8 @@ def test_a_small_robot_is_detected_again_on_a_crop_and_mapped_back(tmp_path, pan
     """A full view shrunk to 0.4 of its size inside a grey frame: the robot spans less than
     `ZoomConfig.below`, so `detect_zoomed` detects again on a crop around it; its keypoints are
     in the full image's pixels and closer to the truth than the single pass's. A robot at the
-    size the network knows is left to the single pass."""
+    size the network knows, or a first pass without enough confident keypoints, is left to the
+    single pass."""
     import dataclasses
 
     import cv2
@@ -127,6 +128,10 @@ def test_a_small_robot_is_detected_again_on_a_crop_and_mapped_back(tmp_path, pan
     box = robot_box(one.mask_prob[0], 320, 240)
     assert box is not None and zoom_window(box, 320, 240, ZoomConfig()) is not None, box
     zoomed = detect_zoomed(model, small, zoom=ZoomConfig())
+    assert zoomed.zoomed.all()
+    # a first pass with fewer confident keypoints than a pose needs (here: asked for more than the
+    # 27 the model has) is no robot to zoom on
+    assert not detect_zoomed(model, small, zoom=ZoomConfig(min_keypoints=28)).zoomed.any()
 
     def median_error(det, truth):
         ok = det.confidence >= 0.1
@@ -141,4 +146,5 @@ def test_a_small_robot_is_detected_again_on_a_crop_and_mapped_back(tmp_path, pan
     assert offset[0] - 5 <= xs.mean() * 320 / gw <= offset[0] + 133 and offset[1] - 5 <= ys.mean() * 240 / gh <= offset[1] + 101
     # the original frames: nothing to zoom, the same detections as one pass
     full = detect_zoomed(model, images, zoom=ZoomConfig())
+    assert not full.zoomed.any()
     np.testing.assert_array_equal(full.uv, detect(model, images).uv)

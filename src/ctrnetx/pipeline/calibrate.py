@@ -183,7 +183,7 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
                     f"{intr.width}x{intr.height}; fix camera.json or the images"
                 )
             imgs.append(img)
-        zoom = ZoomConfig(below=cfg.detect_zoom_below) if cfg.detect_zoom_below > 0 else None
+        zoom = ZoomConfig(below=cfg.detect_zoom_below, min_confidence=cfg.confidence_threshold) if cfg.detect_zoom_below > 0 else None
         d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom)
         if part_classifier is not None:
             prob = part_classifier.predict(imgs)

@@ -69,13 +69,18 @@ class ZoomConfig:
     so that the box spans `target` of it (at most `max_zoom` times closer), kept inside the
     image. The network sees the robot at about the size it was trained on; the results are mapped
     back to the full image exactly (integer crop, pixel centres at integers). A box within `border`
-    of the image's edge is a robot cut off by the frame, not a small one: no second pass."""
+    of the image's edge is a robot cut off by the frame, not a small one: no second pass. Nor
+    when the first pass found fewer than `min_keypoints` keypoints at `min_confidence` (no robot
+    a pose could rest on: a crop of clutter gives confident nonsense); and the crop's result is
+    kept only where it finds `min_keypoints` too (else the crop missed the robot)."""
 
     below: float = 0.4
     target: float = 0.6
     max_zoom: float = 3.0
     min_mask_pixels: int = 4  # fewer mask pixels at heatmap resolution: no box, no second pass
     border: float = 0.02  # share of the image's width / height
+    min_keypoints: int = 4
+    min_confidence: float = 0.1  # the pipeline's default `CalibrationConfig.confidence_threshold`
 
 
 def robot_box(mask_prob: np.ndarray, width: int, height: int, min_pixels: int = 4) -> tuple[float, float, float, float] | None:
@@ -119,8 +124,11 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
         return first
     h, w = images[0].shape[:2]
     size = network_input_size(model, w, h, input_scale)
+    found = (first.confidence >= zoom.min_confidence).sum(1)
     todo = []
     for i, m in enumerate(first.mask_prob):
+        if found[i] < zoom.min_keypoints:
+            continue
         box = robot_box(m, w, h, zoom.min_mask_pixels)
         win = zoom_window(box, w, h, zoom) if box is not None else None
         if win is not None:
@@ -141,6 +149,8 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
     gh, gw = first.mask_prob.shape[1:]
     det = Detections(first.uv.copy(), first.confidence.copy(), first.part_prob.copy(), first.mask_prob.copy(), first.zoomed.copy())
     for j, (i, (x0, y0, cw, ch)) in enumerate(todo):
+        if (conf[j] >= zoom.min_confidence).sum() < zoom.min_keypoints:
+            continue
         det.zoomed[i] = True
         det.uv[i] = rescale_pixels(uv[j], cw / size[0], ch / size[1]) + np.array([x0, y0])
         det.confidence[i] = conf[j].numpy()
