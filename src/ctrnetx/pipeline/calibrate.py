@@ -43,7 +43,7 @@ class CalibrationConfig:
     detect_input_scale: float = 1.0
     # detect again on a crop around a robot that spans less than this share of the image
     # (`detect.ZoomConfig`; the network was trained on robots spanning about 35-90 % of it); 0:
-    # one pass. On far-camera episodes it brought the detections from 9.8 to 3.5 px (README)
+    # one pass. On far-camera episodes it brought the detections from 9.8 to 3.6 px (README)
     detect_zoom_below: float = 0.4
     part_threshold: float = 0.5
     confidence_threshold: float = 0.1  # chosen on tuning episodes (seeds 2001, 2002), not the benchmark sets
