@@ -35,8 +35,8 @@ from ctrnetx.data.io import read_image, write_atomic_bytes, write_csv, write_ima
 from ctrnetx.errors import InputError
 from ctrnetx.eval.metrics import mask_iou, rotation_error_deg, translation_error_m
 from ctrnetx.geometry.intrinsics import project_with_depth
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_and_detections, calibration_json, resolve_config
-from ctrnetx.pipeline.detect import detect
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_and_detections, calibration_json, resolve_config, zoom_config
+from ctrnetx.pipeline.detect import detect_zoomed
 from ctrnetx.pipeline.engines import map_tasks
 from ctrnetx.pipeline.many import EpisodeTask, cached_model, cached_robot, episode_tasks, reusable_result, run_key, use_threads
 
@@ -131,7 +131,8 @@ def _audit_episode(task, cfg, audit_cfg, model_path, results, key, out) -> dict:
         mask_prob = det.mask_prob[frames]
     else:  # reuse the pose; the masks of the sampled frames only need the network
         imgs = [read_image(episode.image_path(i)) for i in frames]
-        mask_prob = detect(model, imgs, resolve_config(cfg, model).decoder).mask_prob
+        full = resolve_config(cfg, model)
+        mask_prob = detect_zoomed(model, imgs, full.decoder, full.detect_input_scale, zoom_config(full)).mask_prob
     if res.get("T_cam_base") is None:
         return {"episode": task.rel, "verdict": "undecided", "reason": f"no pose of ours: {res.get('reason', 'calibration failed')}", "dataset_source": theirs.get("source", "")}
     T_ours = np.asarray(res["T_cam_base"], dtype=np.float64)

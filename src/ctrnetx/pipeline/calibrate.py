@@ -169,6 +169,11 @@ def run_detection(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, 
         bar.close()
 
 
+def zoom_config(cfg: CalibrationConfig) -> ZoomConfig | None:
+    """The second detection pass `cfg` asks for (`detect_zoom_below`), None for one pass."""
+    return ZoomConfig(below=cfg.detect_zoom_below, min_confidence=cfg.confidence_threshold) if cfg.detect_zoom_below > 0 else None
+
+
 def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, bar, part_classifier=None) -> Detections:
     intr = episode.intrinsics
     parts = []
@@ -183,8 +188,7 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
                     f"{intr.width}x{intr.height}; fix camera.json or the images"
                 )
             imgs.append(img)
-        zoom = ZoomConfig(below=cfg.detect_zoom_below, min_confidence=cfg.confidence_threshold) if cfg.detect_zoom_below > 0 else None
-        d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom)
+        d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom_config(cfg))
         if part_classifier is not None:
             prob = part_classifier.predict(imgs)
             names = part_classifier.cfg.part_names
