@@ -1,0 +1,69 @@
+"""Make a far-camera copy of an episode: every image shrunk by --scale into the middle of a grey
+frame of the original size, the intrinsics changed to match, so the robot is smaller in the
+image while the pose, joints and ground truth stay. For checking small-robot detection on real
+footage (`CalibrationConfig.detect_zoom_below`).
+
+    python bench/shrink_episode.py EP OUT [--scale 0.5] [--seed 0]
+
+The frame is grey (114) with pixel noise of 4 grey levels; the shrunk image keeps its own
+content. Pixel centres at integers: u' = s (u + 0.5) - 0.5 + offset, so fx, fy scale by s and
+cx' = s (cx + 0.5) - 0.5 + ox (cy likewise). Distortion coefficients, if any, are kept as they are
+(they act on normalised coordinates, which the shrink leaves unchanged).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+
+import cv2
+import numpy as np
+
+from ctrnetx.data.io import read_image, write_image
+
+EPISODE_FILES = ("joints.csv", "robot.json", "ground_truth.json", "dataset_extrinsics.json")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("episode")
+    ap.add_argument("out")
+    ap.add_argument("--scale", type=float, default=0.5)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    if not 0.05 <= args.scale <= 1.0:
+        sys.exit("error: --scale must lie in [0.05, 1]")
+    if os.path.exists(args.out):
+        sys.exit(f"error: {args.out} exists; remove it or choose another folder")
+    with open(os.path.join(args.episode, "camera.json")) as f:
+        cam = json.load(f)
+    W, H = int(cam["width"]), int(cam["height"])
+    w, h = max(1, round(W * args.scale)), max(1, round(H * args.scale))
+    ox, oy = (W - w) // 2, (H - h) // 2
+    sx, sy = w / W, h / H
+    K = np.asarray(cam["K"], dtype=np.float64)
+    K[0, 0] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = sx * (K[0, 2] + 0.5) - 0.5 + ox
+    K[1, 2] = sy * (K[1, 2] + 0.5) - 0.5 + oy
+    os.makedirs(os.path.join(args.out, "images"))
+    for name in EPISODE_FILES:
+        if os.path.exists(os.path.join(args.episode, name)):
+            shutil.copy(os.path.join(args.episode, name), args.out)
+    with open(os.path.join(args.out, "camera.json"), "w") as f:
+        json.dump({**cam, "K": K.tolist()}, f, indent=1)
+    rng = np.random.default_rng(args.seed)
+    names = sorted(os.listdir(os.path.join(args.episode, "images")))
+    for name in names:
+        image = read_image(os.path.join(args.episode, "images", name))
+        frame = np.clip(114 + rng.normal(0, 4, (H, W, 3)), 0, 255).astype(np.uint8)
+        frame[oy : oy + h, ox : ox + w] = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        write_image(os.path.join(args.out, "images", name), frame)
+    print(f"{len(names)} images shrunk to {w}x{h} inside {W}x{H} -> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
