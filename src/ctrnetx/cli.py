@@ -106,9 +106,7 @@ def calibrate_cmd(
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
-    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline, outline_starts=outline_starts, frame_without_tool_part=tool_part_check)
-    if not zoom:
-        cfg.detect_zoom_below = 0.0
+    cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline, outline_starts=outline_starts, frame_without_tool_part=tool_part_check, detect_zoom_below=CalibrationConfig.detect_zoom_below if zoom else 0.0)
     model_path = str(model) if model else None
     if adapt:
         model_path = _adapt_to_episode(episode, out / "adapt", model, adapt_steps) or model_path

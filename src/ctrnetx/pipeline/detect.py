@@ -50,13 +50,16 @@ def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", 
     of `network_input_size(..., input_scale)`."""
     h, w = images[0].shape[:2]
     size = network_input_size(model, w, h, input_scale)
+    det = _run_network(model, images, size, decoder)
+    det.uv = rescale_pixels(det.uv, w / size[0], h / size[1])
+    return det
+
+
+def _run_network(model: KeypointNet, images: list[np.ndarray], size: tuple[int, int], decoder: str) -> Detections:
+    """The network on `images` resized to `size` (w, h); keypoints `uv` in those input pixels."""
     out = inference_model(model)(prepare(images, size))
-    codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
-    uv, conf = codec.decode(out.heatmaps, decoder)
-    sx, sy = size[0] / w, size[1] / h
-    uv = uv.numpy().astype(np.float64)
-    uv_orig = rescale_pixels(uv, 1.0 / sx, 1.0 / sy)
-    return Detections(uv_orig, conf.numpy(), torch.sigmoid(out.part_logits).numpy(), torch.sigmoid(out.mask_logits[:, 0]).numpy())
+    uv, conf = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px).decode(out.heatmaps, decoder)
+    return Detections(uv.numpy().astype(np.float64), conf.numpy(), torch.sigmoid(out.part_logits).numpy(), torch.sigmoid(out.mask_logits[:, 0]).numpy())
 
 
 @dataclass
@@ -140,21 +143,17 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
         crop = images[i][y0 : y0 + ch, x0 : x0 + cw]
         interp = cv2.INTER_AREA if cw > size[0] else cv2.INTER_LINEAR
         crops.append(cv2.resize(crop, size, interpolation=interp))
-    out = inference_model(model)(prepare(crops, size))
-    codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
-    uv, conf = codec.decode(out.heatmaps, decoder)
-    uv = uv.numpy().astype(np.float64)
-    part = torch.sigmoid(out.part_logits).numpy()
-    mask = torch.sigmoid(out.mask_logits[:, 0]).numpy()
+    second = _run_network(model, crops, size, decoder)
+    mask = second.mask_prob
     gh, gw = first.mask_prob.shape[1:]
     det = Detections(first.uv.copy(), first.confidence.copy(), first.part_prob.copy(), first.mask_prob.copy(), first.zoomed.copy())
     for j, (i, (x0, y0, cw, ch)) in enumerate(todo):
-        if (conf[j] >= zoom.min_confidence).sum() < zoom.min_keypoints:
+        if (second.confidence[j] >= zoom.min_confidence).sum() < zoom.min_keypoints:
             continue
         det.zoomed[i] = True
-        det.uv[i] = rescale_pixels(uv[j], cw / size[0], ch / size[1]) + np.array([x0, y0])
-        det.confidence[i] = conf[j].numpy()
-        det.part_prob[i] = part[j]
+        det.uv[i] = rescale_pixels(second.uv[j], cw / size[0], ch / size[1]) + np.array([x0, y0])
+        det.confidence[i] = second.confidence[j]
+        det.part_prob[i] = second.part_prob[j]
         # the crop's mask into the full frame's heatmap grid (cells whose centres fall in the crop)
         gx0, gx1 = int(np.ceil(x0 * gw / w - 0.5)), int(np.floor((x0 + cw) * gw / w - 0.5)) + 1
         gy0, gy1 = int(np.ceil(y0 * gh / h - 0.5)), int(np.floor((y0 + ch) * gh / h - 0.5)) + 1
