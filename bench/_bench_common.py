@@ -45,7 +45,8 @@ def _cache_key(model_path: str | None, episode_dir: str, cfg: CalibrationConfig)
     with open(path, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()[:16]
     fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}" + (f"|{cfg.detect_input_scale:g}" if cfg.detect_input_scale != 1.0 else "") + (
-        f"|zoom{cfg.detect_zoom_below:g}" if cfg.detect_zoom_below > 0 else "")
+        f"|zoom{cfg.detect_zoom_below:g}" if cfg.detect_zoom_below > 0 else "") + (
+        f"|search{cfg.detect_search_below:g}:{cfg.detect_search_zoom:g}" if cfg.detect_zoom_below > 0 and cfg.detect_search_below > 0 and cfg.detect_search_zoom > 0 else "")
     return hashlib.sha256(fields.encode()).hexdigest()[:20]
 
 
@@ -55,14 +56,17 @@ def cached_detections(model, model_path: str | None, episode: Episode, episode_d
     file = os.path.join(cache, _cache_key(model_path, episode_dir, cfg) + ".npz") if cache else None
     if file and os.path.exists(file):
         z = np.load(file)
-        return Detections(z["uv"], z["confidence"], z["part_prob"], z["mask_prob"], z["zoomed"] if "zoomed" in z else None), None
+        window = tuple(int(v) for v in z["search_window"]) if "search_window" in z else None
+        return Detections(z["uv"], z["confidence"], z["part_prob"], z["mask_prob"], z["zoomed"] if "zoomed" in z else None, window, z["windows"] if "windows" in z else None), None
     t0 = time.perf_counter()
     det = run_detection(model, episode, cfg, progress=False)
     seconds = time.perf_counter() - t0
     if file:
         os.makedirs(cache, exist_ok=True)
         tmp = file + ".tmp.npz"
-        np.savez_compressed(tmp, uv=det.uv, confidence=det.confidence, part_prob=det.part_prob, mask_prob=det.mask_prob, **({"zoomed": det.zoomed} if det.zoomed is not None else {}))
+        np.savez_compressed(tmp, uv=det.uv, confidence=det.confidence, part_prob=det.part_prob, mask_prob=det.mask_prob, **({"zoomed": det.zoomed} if det.zoomed is not None else {}),
+                            **({"search_window": np.array(det.search_window)} if det.search_window is not None else {}),
+                            **({"windows": det.windows} if det.windows is not None else {}))
         os.replace(tmp, file)
     return det, seconds
 

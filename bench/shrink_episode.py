@@ -1,9 +1,11 @@
 """Make a far-camera copy of an episode: every image shrunk by --scale into the middle of a grey
 frame of the original size, the intrinsics changed to match, so the robot is smaller in the
 image while the pose, joints and ground truth stay. For checking small-robot detection on real
-footage (`CalibrationConfig.detect_zoom_below`).
+footage (`CalibrationConfig.detect_zoom_below`). With --canvas C the frame is C times the
+original size instead, so that the robot is small in the image at the original's resolution (a
+far camera with a high-resolution sensor: `--scale 1 --canvas 3`).
 
-    python bench/shrink_episode.py EP OUT [--scale 0.5] [--seed 0]
+    python bench/shrink_episode.py EP OUT [--scale 0.5] [--canvas 1] [--seed 0]
 
 The frame is grey (114) with pixel noise of 4 grey levels; the shrunk image keeps its own
 content. Pixel centres at integers: u' = s (u + 0.5) - 0.5 + offset, so fx, fy scale by s and
@@ -32,18 +34,22 @@ def main() -> None:
     ap.add_argument("episode")
     ap.add_argument("out")
     ap.add_argument("--scale", type=float, default=0.5)
+    ap.add_argument("--canvas", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     if not 0.05 <= args.scale <= 1.0:
         sys.exit("error: --scale must lie in [0.05, 1]")
+    if not 1.0 <= args.canvas <= 8.0:
+        sys.exit("error: --canvas must lie in [1, 8]")
     if os.path.exists(args.out):
         sys.exit(f"error: {args.out} exists; remove it or choose another folder")
     with open(os.path.join(args.episode, "camera.json")) as f:
         cam = json.load(f)
-    W, H = int(cam["width"]), int(cam["height"])
-    w, h = max(1, round(W * args.scale)), max(1, round(H * args.scale))
+    W0, H0 = int(cam["width"]), int(cam["height"])
+    W, H = round(W0 * args.canvas), round(H0 * args.canvas)
+    w, h = max(1, round(W0 * args.scale)), max(1, round(H0 * args.scale))
     ox, oy = (W - w) // 2, (H - h) // 2
-    sx, sy = w / W, h / H
+    sx, sy = w / W0, h / H0
     K = np.asarray(cam["K"], dtype=np.float64)
     K[0, 0] *= sx
     K[1, 1] *= sy
@@ -54,7 +60,7 @@ def main() -> None:
         if os.path.exists(os.path.join(args.episode, name)):
             shutil.copy(os.path.join(args.episode, name), args.out)
     with open(os.path.join(args.out, "camera.json"), "w") as f:
-        json.dump({**cam, "K": K.tolist()}, f, indent=1)
+        json.dump({**cam, "K": K.tolist(), "width": W, "height": H}, f, indent=1)
     rng = np.random.default_rng(args.seed)
     names = sorted(os.listdir(os.path.join(args.episode, "images")))
     for name in names:

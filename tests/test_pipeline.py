@@ -240,3 +240,24 @@ def test_zoom_window_frames_a_small_robot_and_leaves_cut_off_or_large_ones():
     assert zoom_window((60, 40, 260, 200), 320, 240, cfg) is None  # spans 67 % already
     tiny = zoom_window((158, 118, 162, 122), 320, 240, cfg)
     assert tiny[2] == round(320 / cfg.max_zoom)  # at most max_zoom closer
+
+
+def test_search_tiles_cover_the_image_and_a_window_never_zooms_out_or_leaves_it():
+    """`search_tiles` cuts the image into crops `zoom` times closer that overlap by about half a
+    tile and together cover every pixel; `window_around` frames a box inside the image, between 1x
+    and `max_zoom` closer."""
+    from ctrnetx.pipeline.detect import search_tiles, window_around
+
+    for w, h, zoom in ((320, 240, 2.5), (1600, 1200, 2.5), (640, 480, 3.0)):
+        tiles = search_tiles(w, h, zoom)
+        covered = np.zeros((h, w), bool)
+        for x0, y0, cw, ch in tiles:
+            assert (cw, ch) == (round(w / zoom), round(h / zoom))
+            assert 0 <= x0 and x0 + cw <= w and 0 <= y0 and y0 + ch <= h
+            covered[y0 : y0 + ch, x0 : x0 + cw] = True
+        assert covered.all()
+        xs = sorted({t[0] for t in tiles})
+        assert max(np.diff(xs)) <= 0.6 * tiles[0][2]  # neighbours share about half a tile
+    assert window_around((0, 0, 320, 240), 320, 240, 0.6, 3.0) == (0, 0, 320, 240)  # never farther than the image
+    x0, y0, cw, ch = window_around((300, 220, 319, 239), 320, 240, 0.6, 3.0)
+    assert (cw, ch) == (107, 80) and x0 + cw == 320 and y0 + ch == 240  # 3x closer at most, inside the image

@@ -148,3 +148,86 @@ def test_a_small_robot_is_detected_again_on_a_crop_and_mapped_back(tmp_path, pan
     full = detect_zoomed(model, images, zoom=ZoomConfig())
     assert not full.zoomed.any()
     np.testing.assert_array_equal(full.uv, detect(model, images).uv)
+
+
+def test_a_robot_too_small_for_the_first_pass_is_found_by_a_search(tmp_path, panda):
+    """A full view at its own resolution in the middle of a frame 5 times its size: the first
+    pass finds no keypoint, `search_window` finds the robot on tiles, and `detect_in_window` puts
+    its keypoints, in the large frame's pixels, as close to the truth as in the original frames.
+    The same frames with the robot painted out give no window: the search finds no robot in
+    what is left."""
+    import dataclasses
+    import os
+
+    import cv2
+    import numpy as np
+
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.data.io import read_image, read_mask
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.eval.episode_eval import load_ground_truth
+    from ctrnetx.geometry.intrinsics import project_with_depth
+    from ctrnetx.pipeline.detect import SearchConfig, ZoomConfig, detect, detect_in_window, search_window
+
+    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 4), p_episode_partial=0.0)
+    generate(SynthJob(str(tmp_path), 1, seed=7, workers=1), cfg, progress=False)
+    ep_dir = str(tmp_path / "episodes" / "episode_00000")
+    ep = load_episode(ep_dir, panda.joint_names)
+    model = load_model().eval()
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
+    ref, _ = project_with_depth(np.asarray(load_ground_truth(ep_dir)["T_cam_base"]), ep.intrinsics.K, kp3d)
+    images = [read_image(ep.image_path(i)) for i in range(len(ep))]
+    offset = np.array([700, 500])
+    rng = np.random.default_rng(0)
+    large, empty = [], []
+    for i, im in enumerate(images):
+        frame = np.clip(114 + rng.normal(0, 4, (1200, 1600, 3)), 0, 255).astype(np.uint8)
+        painted_out = frame.copy()
+        frame[500:740, 700:1020] = im
+        robot = cv2.dilate((read_mask(os.path.join(ep_dir, "masks", f"{i:05d}.png")) > 0).astype(np.uint8), np.ones((7, 7), np.uint8))
+        painted_out[500:740, 700:1020] = cv2.inpaint(im, robot, 5, cv2.INPAINT_TELEA)
+        large.append(frame)
+        empty.append(painted_out)
+    first = detect(model, large)
+    assert (first.confidence >= 0.1).sum() == 0  # the first pass sees no robot at 1/5 of its size
+
+    window = search_window(model, large, SearchConfig(), ZoomConfig())
+    assert window is not None
+    x0, y0, cw, ch = window
+    assert x0 <= 700 + 80 and x0 + cw >= 1020 - 80 and y0 <= 500 + 60 and y0 + ch >= 740 - 60  # around the robot
+    assert cw < 800  # and much closer than the full frame
+    first.zoomed = np.zeros(len(large), bool)
+    kept = detect_in_window(model, large, first, list(range(len(large))), window, 4, 0.1)
+    assert kept == len(large) and first.zoomed.all()
+
+    def median_error(det, truth):
+        ok = det.confidence >= 0.1
+        return float(np.median(np.linalg.norm(det.uv - truth, axis=-1)[ok]))
+
+    original = median_error(detect(model, images), ref)
+    assert median_error(first, ref + offset) < 1.2 * original  # 14.3 px measured, 16.2 px in the original frames
+    assert search_window(model, empty, SearchConfig(), ZoomConfig()) is None
+
+    # the same frames calibrated: the search runs inside `run_detection`, and the RANSAC radius
+    # follows the view the network saw (the window), not the large frame
+    from ctrnetx.data.episode import Episode
+    from ctrnetx.data.io import write_image
+    from ctrnetx.eval.metrics import add_error
+    from ctrnetx.geometry.intrinsics import Intrinsics
+    from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, resolve_config, run_detection
+
+    os.makedirs(tmp_path / "large" / "images")
+    names = [f"{i:05d}.png" for i in range(len(large))]
+    for name, frame in zip(names, large):
+        write_image(str(tmp_path / "large" / "images" / name), frame)
+    intr = ep.intrinsics
+    big = Episode(str(tmp_path / "large"), Intrinsics(intr.fx, intr.fy, intr.cx + 700, intr.cy + 500, 1600, 1200), names, ep.joints, ep.joint_names, ep.robot_ref)
+    cfg = resolve_config(CalibrationConfig(outline=False, bootstrap=0), model)
+    det = run_detection(model, big, cfg, progress=False)
+    assert det.search_window is not None and det.zoomed.all()
+    cal = calibrate_from_detections(big, panda, model.cfg.keypoint_set, list(model.cfg.part_names), det, cfg)
+    assert abs(cal.summary["reprojection_threshold_px"] - 0.04 * np.hypot(*det.search_window[2:])) < 1e-6
+    T_true = np.asarray(load_ground_truth(ep_dir)["T_cam_base"])
+    eval_pts = panda.keypoints(torch.as_tensor(big.joints), "dream").numpy()
+    assert max(add_error(cal.T_cam_base, T_true, eval_pts[i]) for i in range(len(big))) < 0.05  # m
+    assert run_detection(model, big, resolve_config(CalibrationConfig(detect_search_below=0.0), model), progress=False).search_window is None

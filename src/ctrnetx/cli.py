@@ -160,6 +160,9 @@ def _print_calibration(res: dict) -> None:
         f"frames used {res['frames_used']}/{res['frames_total']}, keypoints used {res['keypoints_used']}, "
         f"reprojection error {rep.get('mean', float('nan')):.2f} px (mean)"
     )
+    if res.get("search_window"):
+        x0, y0, cw, ch = res["search_window"]
+        typer.echo(f"small robot: not found in the full frames; found by a search in the window x {x0}-{x0 + cw}, y {y0}-{y0 + ch} px (--no-zoom: one pass)")
     if res.get("frames_zoomed"):
         typer.echo(f"small robot: {res['frames_zoomed']} frame(s) detected again on a crop around it (--no-zoom: one pass)")
     if "outline" in res:

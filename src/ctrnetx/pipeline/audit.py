@@ -36,7 +36,7 @@ from ctrnetx.errors import InputError
 from ctrnetx.eval.metrics import mask_iou, rotation_error_deg, translation_error_m
 from ctrnetx.geometry.intrinsics import project_with_depth
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_and_detections, calibration_json, resolve_config, zoom_config
-from ctrnetx.pipeline.detect import detect_zoomed
+from ctrnetx.pipeline.detect import detect_in_window, detect_zoomed, robot_missing
 from ctrnetx.pipeline.engines import map_tasks
 from ctrnetx.pipeline.many import EpisodeTask, cached_model, cached_robot, episode_tasks, reusable_result, run_key, use_threads
 
@@ -132,7 +132,13 @@ def _audit_episode(task, cfg, audit_cfg, model_path, results, key, out) -> dict:
     else:  # reuse the pose; the masks of the sampled frames only need the network
         imgs = [read_image(episode.image_path(i)) for i in frames]
         full = resolve_config(cfg, model)
-        mask_prob = detect_zoomed(model, imgs, full.decoder, full.detect_input_scale, zoom_config(full)).mask_prob
+        zoom = zoom_config(full)
+        det = detect_zoomed(model, imgs, full.decoder, full.detect_input_scale, zoom)
+        if res.get("search_window") and zoom is not None:  # calibrate found the robot by a search
+            missing = [int(j) for j in np.nonzero(robot_missing(det, zoom))[0]]
+            if missing:
+                detect_in_window(model, [imgs[j] for j in missing], det, missing, tuple(res["search_window"]), zoom.min_keypoints, zoom.min_confidence, full.decoder, full.detect_input_scale)
+        mask_prob = det.mask_prob
     if res.get("T_cam_base") is None:
         return {"episode": task.rel, "verdict": "undecided", "reason": f"no pose of ours: {res.get('reason', 'calibration failed')}", "dataset_source": theirs.get("source", "")}
     T_ours = np.asarray(res["T_cam_base"], dtype=np.float64)
@@ -143,7 +149,7 @@ def _audit_episode(task, cfg, audit_cfg, model_path, results, key, out) -> dict:
     kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name, shrink=float(res.get("keypoint_shrink", 1.0))).numpy()
     uv = np.asarray([fr["keypoints"] for fr in res["frames"]], dtype=np.float64)
     selected = np.asarray([fr["selected"] for fr in res["frames"]], dtype=bool)
-    radius = cfg.reprojection_threshold * float(np.hypot(intr.width, intr.height))
+    radius = float(res.get("reprojection_threshold_px", cfg.reprojection_threshold * np.hypot(intr.width, intr.height)))  # the radius calibrate used
     from ctrnetx.render.synthetic import SyntheticRenderer
 
     renderer = SyntheticRenderer(robot, robot.urdf.source_path)

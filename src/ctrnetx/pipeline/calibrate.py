@@ -24,7 +24,7 @@ from ctrnetx.geometry.intrinsics import in_image, project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model
-from ctrnetx.pipeline.detect import Detections, ZoomConfig, detect_zoomed
+from ctrnetx.pipeline.detect import Detections, SearchConfig, ZoomConfig, detect_in_window, detect_zoomed, robot_missing, search_window
 from ctrnetx.pipeline.visibility import VisibilityDecision, decide, parse_source
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
@@ -45,9 +45,14 @@ class CalibrationConfig:
     # (`detect.ZoomConfig`; the network was trained on robots spanning about 35-90 % of it); 0:
     # one pass. On far-camera episodes it brought the detections from 9.8 to 3.6 px (README)
     detect_zoom_below: float = 0.4
+    # where the first pass finds the robot (`ZoomConfig.min_keypoints`) in fewer than this share of
+    # the frames, search for it on tiles `detect_search_zoom` times closer (`SearchConfig`) and
+    # detect those frames again on the window it is found in; 0: no search (nor with one pass)
+    detect_search_below: float = 0.25
+    detect_search_zoom: float = 2.5
     part_threshold: float = 0.5
     confidence_threshold: float = 0.1  # chosen on tuning episodes (seeds 2001, 2002), not the benchmark sets
-    reprojection_threshold: float = 0.04  # RANSAC / re-selection radius, fraction of the image diagonal (tuned likewise)
+    reprojection_threshold: float = 0.04  # RANSAC / re-selection radius, fraction of the diagonal of the view the network saw (the image, or the crop of a second pass; tuned likewise)
     reselect: bool = True
     reselect_min_confidence: float = 0.1
     bootstrap: int = 30
@@ -196,7 +201,33 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
         parts.append(d)
         bar.update(len(imgs))
     fields = ("uv", "confidence", "part_prob", "mask_prob", "zoomed")
-    return Detections(*(np.concatenate([getattr(d, f) for d in parts]) for f in fields))
+    det = Detections(*(np.concatenate([getattr(d, f) for d in parts]) for f in fields), windows=np.concatenate([d.windows for d in parts]))
+    zoom = zoom_config(cfg)
+    if zoom is not None and cfg.detect_search_below > 0 and cfg.detect_search_zoom > 0:
+        part_prob = det.part_prob.copy()
+        _search_missing_robot(model, episode, det, cfg, zoom, bar)
+        if part_classifier is not None:
+            det.part_prob = part_prob  # the classifier's, on the full images
+    return det
+
+
+def _search_missing_robot(model: KeypointNet, episode: Episode, det: Detections, cfg: CalibrationConfig, zoom: ZoomConfig, bar) -> None:
+    """Where the first pass finds the robot in too few frames (`cfg.detect_search_below`), search
+    for it (`SearchConfig`) on the frames it missed and detect them again on the window found;
+    in place, `det.search_window` set when found."""
+    missing = np.nonzero(robot_missing(det, zoom))[0]
+    if 1.0 - len(missing) / len(det.uv) >= cfg.detect_search_below or len(missing) == 0:
+        return
+    search = SearchConfig(zoom=cfg.detect_search_zoom, min_confidence=zoom.min_confidence)
+    sample = np.unique(np.linspace(0, len(missing) - 1, min(search.sample_frames, len(missing))).round().astype(int))
+    bar.set_postfix_str("searching for a small robot")
+    window = search_window(model, [read_image(episode.image_path(int(missing[j]))) for j in sample], search, zoom, cfg.decoder, cfg.detect_input_scale)
+    if window is None:
+        return
+    det.search_window = window
+    for start in range(0, len(missing), cfg.batch_size):
+        frames = [int(i) for i in missing[start : start + cfg.batch_size]]
+        detect_in_window(model, [read_image(episode.image_path(i)) for i in frames], det, frames, window, zoom.min_keypoints, zoom.min_confidence, cfg.decoder, cfg.detect_input_scale)
 
 
 def _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px) -> PnPResult:
@@ -406,6 +437,7 @@ def calibrate_and_detections(episode: Episode, robot: Robot, model: KeypointNet,
         thresholds = [by_part.get(p, 0.0) for p in model.cfg.part_names]
     cal = calibrate_from_detections(episode, robot, kps.name, list(model.cfg.part_names), det, cfg, thresholds, progress)
     cal.summary["frames_zoomed"] = int(det.zoomed.sum()) if det.zoomed is not None else 0  # detected again on a crop around a small robot
+    cal.summary["search_window"] = list(det.search_window) if det.search_window is not None else None  # (x0, y0, w, h) px where a search found a robot the first pass missed
     if cfg.refine and cal.T_cam_base is not None:
         from ctrnetx.pipeline.refine import RefineConfig, refine_pose
 
@@ -427,7 +459,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     K = intr.K
     dist = episode.distortion
     w, h = intr.width, intr.height
-    thr = cfg.reprojection_threshold * float(np.hypot(w, h))
+    thr = cfg.reprojection_threshold * det.view_diagonal(w, h, cfg.confidence_threshold)  # the view the network saw: a small robot's detections err in fewer image pixels
     shrink = 1.0 if cfg.keypoint_shrink is None else float(cfg.keypoint_shrink)
     kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name, shrink=shrink).numpy()
     thr_parts = part_thresholds if part_thresholds is not None else cfg.part_threshold
@@ -494,6 +526,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         err = np.linalg.norm(proj - det.uv, axis=-1)[used]
         summary["reprojection_error_px"] = {"mean": float(err.mean()), "median": float(np.median(err))}
     summary["frames_total"] = len(episode)
+    summary["reprojection_threshold_px"] = thr  # RANSAC / re-selection radius: reprojection_threshold x the diagonal of the view the network saw
     summary["frames_used"] = int(used.any(1).sum())
     summary["keypoints_used"] = int(used.sum())
     if cfg.mode == "batch" and T_final is not None:

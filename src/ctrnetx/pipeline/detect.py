@@ -19,13 +19,30 @@ from ctrnetx.models.keypoint_net import KeypointNet
 class Detections:
     """`uv (T, K, 2)` px in the original images, `confidence (T, K)`, `part_prob (T, P)`,
     `mask_prob (T, h, w)` at heatmap resolution (stride 4 of the network input); `zoomed (T,)`
-    bool: the frame was detected again on a crop (`detect_zoomed`), None when not recorded."""
+    bool: the frame was detected again on a crop (`detect_zoomed`, `detect_in_window`), None
+    when not recorded; `search_window (x0, y0, w, h)` px: where a search found a robot that the
+    first pass did not (`search_window`), else None; `windows (T, 4)` int `(x0, y0, w, h)` px:
+    the part of each image the network saw (the whole image, or the crop of a second pass), None
+    when not recorded."""
 
     uv: np.ndarray
     confidence: np.ndarray
     part_prob: np.ndarray
     mask_prob: np.ndarray
     zoomed: np.ndarray | None = None
+    search_window: tuple[int, int, int, int] | None = None
+    windows: np.ndarray | None = None
+
+    def view_diagonal(self, width: int, height: int, min_confidence: float = 0.1) -> float:
+        """Median diagonal (px) of the part of the images the network saw, over the frames with a
+        keypoint at `min_confidence`; the image's diagonal without `windows`. Detection errors scale with it
+        (a pixel of the network's input covers more image pixels in a larger view)."""
+        full = float(np.hypot(width, height))
+        if self.windows is None:
+            return full
+        seen = (self.confidence >= min_confidence).any(1)
+        diag = np.hypot(self.windows[seen, 2], self.windows[seen, 3])
+        return float(np.median(diag)) if len(diag) else full
 
 
 def network_input_size(model: KeypointNet, width: int, height: int, scale: float = 1.0) -> tuple[int, int]:
@@ -52,6 +69,7 @@ def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", 
     size = network_input_size(model, w, h, input_scale)
     det = _run_network(model, images, size, decoder)
     det.uv = rescale_pixels(det.uv, w / size[0], h / size[1])
+    det.windows = np.tile(np.array([0, 0, w, h]), (len(images), 1))
     return det
 
 
@@ -109,7 +127,17 @@ def zoom_window(box: tuple[float, float, float, float], width: int, height: int,
     bx, by = cfg.border * width, cfg.border * height
     if span >= cfg.below or u0 <= bx or v0 <= by or u1 >= width - bx or v1 >= height - by:
         return None
-    zoom = min(cfg.max_zoom, cfg.target / max(span, 1e-6))
+    return window_around(box, width, height, cfg.target, cfg.max_zoom)
+
+
+def window_around(box: tuple[float, float, float, float], width: int, height: int, target: float, max_zoom: float) -> tuple[int, int, int, int]:
+    """Integer crop `(x0, y0, w, h)` px of the image's aspect ratio, centred on `box` `(u0, v0,
+    u1, v1)` px and kept inside the image, in which the box spans `target` of the crop (the larger
+    of its width and height shares), at most `max_zoom` times closer than the full image and never
+    farther."""
+    u0, v0, u1, v1 = box
+    span = max((u1 - u0) / width, (v1 - v0) / height)
+    zoom = float(np.clip(target / max(span, 1e-6), 1.0, max_zoom))
     cw, ch = int(round(width / zoom)), int(round(height / zoom))
     cx, cy = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
     x0 = int(np.clip(round(cx - cw / 2), 0, width - cw))
@@ -138,32 +166,127 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
             todo.append((i, win))
     if not todo:
         return first
-    crops = []
-    for i, (x0, y0, cw, ch) in todo:
-        crop = images[i][y0 : y0 + ch, x0 : x0 + cw]
-        interp = cv2.INTER_AREA if cw > size[0] else cv2.INTER_LINEAR
-        crops.append(cv2.resize(crop, size, interpolation=interp))
-    second = _run_network(model, crops, size, decoder)
-    mask = second.mask_prob
-    gh, gw = first.mask_prob.shape[1:]
-    det = Detections(first.uv.copy(), first.confidence.copy(), first.part_prob.copy(), first.mask_prob.copy(), first.zoomed.copy())
-    for j, (i, (x0, y0, cw, ch)) in enumerate(todo):
-        if (second.confidence[j] >= zoom.min_confidence).sum() < zoom.min_keypoints:
-            continue
-        det.zoomed[i] = True
-        det.uv[i] = rescale_pixels(second.uv[j], cw / size[0], ch / size[1]) + np.array([x0, y0])
-        det.confidence[i] = second.confidence[j]
-        det.part_prob[i] = second.part_prob[j]
-        # the crop's mask into the full frame's heatmap grid (cells whose centres fall in the crop)
-        gx0, gx1 = int(np.ceil(x0 * gw / w - 0.5)), int(np.floor((x0 + cw) * gw / w - 0.5)) + 1
-        gy0, gy1 = int(np.ceil(y0 * gh / h - 0.5)), int(np.floor((y0 + ch) * gh / h - 0.5)) + 1
-        if gx1 > gx0 and gy1 > gy0:
-            full = np.zeros((gh, gw), np.float32)
-            # grid cell centres in crop-mask coordinates
-            mh, mw = mask.shape[1:]
-            xs = ((np.arange(gx0, gx1) + 0.5) * w / gw - x0) * mw / cw - 0.5
-            ys = ((np.arange(gy0, gy1) + 0.5) * h / gh - y0) * mh / ch - 0.5
-            mx, my = np.meshgrid(xs.astype(np.float32), ys.astype(np.float32))
-            full[gy0:gy1, gx0:gx1] = cv2.remap(mask[j], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            det.mask_prob[i] = full
+    second = _detect_crops(model, [images[i] for i, _ in todo], [win for _, win in todo], size, decoder)
+    det = _copy(first)
+    for j, (i, win) in enumerate(todo):
+        if (second.confidence[j] >= zoom.min_confidence).sum() >= zoom.min_keypoints:
+            _paste(det, i, second, j, win, size, w, h)
     return det
+
+
+def _copy(det: Detections) -> Detections:
+    return Detections(det.uv.copy(), det.confidence.copy(), det.part_prob.copy(), det.mask_prob.copy(), None if det.zoomed is None else det.zoomed.copy(),
+                      det.search_window, None if det.windows is None else det.windows.copy())
+
+
+def _detect_crops(model: KeypointNet, images: list[np.ndarray], windows: list[tuple[int, int, int, int]], size: tuple[int, int], decoder: str) -> Detections:
+    """The network on crop `windows[j]` `(x0, y0, w, h)` of `images[j]`, each resized to `size`
+    (w, h); keypoints in input pixels of the resized crop."""
+    crops = []
+    for im, (x0, y0, cw, ch) in zip(images, windows):
+        interp = cv2.INTER_AREA if cw > size[0] else cv2.INTER_LINEAR
+        crops.append(cv2.resize(im[y0 : y0 + ch, x0 : x0 + cw], size, interpolation=interp))
+    return _run_network(model, crops, size, decoder)
+
+
+def _paste(det: Detections, i: int, crop: Detections, j: int, window: tuple[int, int, int, int], size: tuple[int, int], w: int, h: int) -> None:
+    """Replace frame `i` of `det` (images `w` x `h`) by result `j` of `_detect_crops` on `window`,
+    mapped back exactly (integer crop, pixel centres at integers), and mark it zoomed."""
+    x0, y0, cw, ch = window
+    det.zoomed[i] = True
+    if det.windows is not None:
+        det.windows[i] = window
+    det.uv[i] = rescale_pixels(crop.uv[j], cw / size[0], ch / size[1]) + np.array([x0, y0])
+    det.confidence[i] = crop.confidence[j]
+    det.part_prob[i] = crop.part_prob[j]
+    # the crop's mask into the full frame's heatmap grid (cells whose centres fall in the crop)
+    gh, gw = det.mask_prob.shape[1:]
+    mask = crop.mask_prob[j]
+    full = np.zeros((gh, gw), np.float32)
+    gx0, gx1 = int(np.ceil(x0 * gw / w - 0.5)), int(np.floor((x0 + cw) * gw / w - 0.5)) + 1
+    gy0, gy1 = int(np.ceil(y0 * gh / h - 0.5)), int(np.floor((y0 + ch) * gh / h - 0.5)) + 1
+    if gx1 > gx0 and gy1 > gy0:
+        # grid cell centres in crop-mask coordinates
+        mh, mw = mask.shape
+        xs = ((np.arange(gx0, gx1) + 0.5) * w / gw - x0) * mw / cw - 0.5
+        ys = ((np.arange(gy0, gy1) + 0.5) * h / gh - y0) * mh / ch - 0.5
+        mx, my = np.meshgrid(xs.astype(np.float32), ys.astype(np.float32))
+        full[gy0:gy1, gx0:gx1] = cv2.remap(mask, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    det.mask_prob[i] = full
+
+
+@dataclass
+class SearchConfig:
+    """A search for a robot that the first pass does not find at all (too small, or too unlike
+    the training views at that size), for an episode of one fixed camera.
+
+    Each of up to `sample_frames` frames is cut into overlapping tiles `zoom` times closer than
+    the full image (tiles at half-tile steps). A frame finds the robot in its tile with the most
+    keypoints at `min_confidence` when that tile has at least `min_keypoints` of them. The robot
+    counts as found only when at least `min_share` of the sampled frames find it (clutter gives a
+    few confident keypoints in one frame and other ones in the next; a robot seen by a fixed
+    camera gives them in every frame). The search window then frames the 5th-95th percentiles of
+    all those keypoints (`ZoomConfig.target` / `max_zoom`), and every frame that the first pass
+    left without a robot is detected again on that window."""
+
+    zoom: float = 2.5
+    sample_frames: int = 8
+    min_keypoints: int = 8
+    min_share: float = 0.5
+    min_confidence: float = 0.1
+
+
+def search_tiles(width: int, height: int, zoom: float) -> list[tuple[int, int, int, int]]:
+    """Overlapping crops `(x0, y0, w, h)` px of a `width` x `height` image, each `zoom` times
+    closer than the full image, at about half-tile steps, the last flush with the far edges."""
+    cw, ch = int(round(width / zoom)), int(round(height / zoom))
+    xs = np.unique(np.linspace(0, width - cw, max(2, int(np.ceil(2 * width / cw)))).round().astype(int))
+    ys = np.unique(np.linspace(0, height - ch, max(2, int(np.ceil(2 * height / ch)))).round().astype(int))
+    return [(int(x), int(y), cw, ch) for y in ys for x in xs]
+
+
+@torch.no_grad()
+def search_window(model: KeypointNet, images: list[np.ndarray], search: SearchConfig, zoom: ZoomConfig, decoder: str = "dark", input_scale: float = 1.0) -> tuple[int, int, int, int] | None:
+    """The window `(x0, y0, w, h)` px in which `images` (RGB `(H, W, 3)` uint8 frames of one
+    camera) show the robot, found by `SearchConfig`'s tiles, or None where too few frames find it."""
+    h, w = images[0].shape[:2]
+    size = network_input_size(model, w, h, input_scale)
+    tiles = search_tiles(w, h, search.zoom)
+    points, hits = [], 0
+    for im in images:
+        d = _detect_crops(model, [im] * len(tiles), tiles, size, decoder)
+        ok = d.confidence >= search.min_confidence
+        j = int(np.argmax(ok.sum(1)))
+        if ok[j].sum() < search.min_keypoints:
+            continue
+        x0, y0, cw, ch = tiles[j]
+        points.append(rescale_pixels(d.uv[j][ok[j]], cw / size[0], ch / size[1]) + np.array([x0, y0]))
+        hits += 1
+    if hits == 0 or hits < search.min_share * len(images):
+        return None
+    pts = np.concatenate(points)
+    (u0, v0), (u1, v1) = np.percentile(pts, 5, axis=0), np.percentile(pts, 95, axis=0)
+    return window_around((u0, v0, u1, v1), w, h, zoom.target, zoom.max_zoom)
+
+
+def robot_missing(det: Detections, zoom: ZoomConfig) -> np.ndarray:
+    """`(T,)` bool: frames with fewer than `zoom.min_keypoints` keypoints at `zoom.min_confidence`
+    (no robot a pose could rest on)."""
+    return (det.confidence >= zoom.min_confidence).sum(1) < zoom.min_keypoints
+
+
+def detect_in_window(model: KeypointNet, images: list[np.ndarray], det: Detections, frames: list[int], window: tuple[int, int, int, int], min_keypoints: int, min_confidence: float, decoder: str = "dark", input_scale: float = 1.0) -> int:
+    """Detect `images` (the frames `frames` of `det`) again on `window` and keep, in `det` (in
+    place), each result with at least `min_keypoints` keypoints at `min_confidence`. Returns how
+    many were kept."""
+    h, w = images[0].shape[:2]
+    size = network_input_size(model, w, h, input_scale)
+    crop = _detect_crops(model, images, [window] * len(images), size, decoder)
+    if det.zoomed is None:
+        det.zoomed = np.zeros(len(det.uv), bool)
+    kept = 0
+    for j, i in enumerate(frames):
+        if (crop.confidence[j] >= min_confidence).sum() >= min_keypoints:
+            _paste(det, i, crop, j, window, size, w, h)
+            kept += 1
+    return kept
