@@ -98,7 +98,7 @@ def calibrate_cmd(
     refine_steps: int = typer.Option(100, min=1, help="Optimiser steps of --refine."),
     outline: bool = typer.Option(True, help="Align the robot's rendered outline with image edges after the keypoint PnP. batch: the episode pose on all configurations, from the better of several starts (about 20 s on 2 cores); single: each frame's pose on its own outline and keypoints together (about 0.2 s per frame on 2 cores)."),
     outline_starts: bool = typer.Option(True, help="batch: try copies of the keypoint estimate scaled in depth and turned across the view as starts for the outline alignment (about 8-20 s of it)."),
-    zoom: bool = typer.Option(True, help="Detect again on a crop around a robot that spans less than 40 % of the image (a far camera), so that the network sees it at the size it was trained on."),
+    zoom: bool = typer.Option(True, help="Detect again on a crop around a robot that spans less than 40 % of the image (a far camera), so that the network sees it at the size it was trained on; where the first pass finds no robot in most frames, search for it on tiles first."),
     tool_part_check: bool = typer.Option(True, help="single, with the outline: also solve each frame without the keypoints of the part the tool is mounted on (a foreign tool) and keep whichever pose puts more of its outline on image edges."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
