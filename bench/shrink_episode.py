@@ -3,7 +3,9 @@ frame of the original size, the intrinsics changed to match, so the robot is sma
 image while the pose, joints and ground truth stay. For checking small-robot detection on real
 footage (`CalibrationConfig.detect_zoom_below`). With --canvas C the frame is C times the
 original size instead, so that the robot is small in the image at the original's resolution (a
-far camera with a high-resolution sensor: `--scale 1 --canvas 3`).
+far camera with a high-resolution sensor: `--scale 1 --canvas 3`). `--scale S --canvas S` with S > 1
+enlarges every image (bicubic) instead: the same view at a higher resolution, for checking that
+pixel settings carry over to larger images.
 
     python bench/shrink_episode.py EP OUT [--scale 0.5] [--canvas 1] [--seed 0]
 
@@ -37,10 +39,10 @@ def main() -> None:
     ap.add_argument("--canvas", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    if not 0.05 <= args.scale <= 1.0:
-        sys.exit("error: --scale must lie in [0.05, 1]")
-    if not 1.0 <= args.canvas <= 8.0:
-        sys.exit("error: --canvas must lie in [1, 8]")
+    if not 0.05 <= args.scale <= 8.0:
+        sys.exit("error: --scale must lie in [0.05, 8]")
+    if not max(1.0, args.scale) <= args.canvas <= 8.0:
+        sys.exit("error: --canvas must lie in [max(1, --scale), 8]")
     if os.path.exists(args.out):
         sys.exit(f"error: {args.out} exists; remove it or choose another folder")
     with open(os.path.join(args.episode, "camera.json")) as f:
@@ -66,9 +68,9 @@ def main() -> None:
     for name in names:
         image = read_image(os.path.join(args.episode, "images", name))
         frame = np.clip(114 + rng.normal(0, 4, (H, W, 3)), 0, 255).astype(np.uint8)
-        frame[oy : oy + h, ox : ox + w] = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        frame[oy : oy + h, ox : ox + w] = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if args.scale <= 1 else cv2.INTER_CUBIC)
         write_image(os.path.join(args.out, "images", name), frame)
-    print(f"{len(names)} images shrunk to {w}x{h} inside {W}x{H} -> {args.out}")
+    print(f"{len(names)} images resized to {w}x{h} inside {W}x{H} -> {args.out}")
 
 
 if __name__ == "__main__":

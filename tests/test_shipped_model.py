@@ -97,26 +97,14 @@ def test_a_small_robot_is_detected_again_on_a_crop_and_mapped_back(tmp_path, pan
     in the full image's pixels and closer to the truth than the single pass's. A robot at the
     size the network knows, or a first pass without enough confident keypoints, is left to the
     single pass."""
-    import dataclasses
 
     import cv2
     import numpy as np
 
-    from ctrnetx.data.episode import load_episode
-    from ctrnetx.data.io import read_image
-    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
-    from ctrnetx.eval.episode_eval import load_ground_truth
-    from ctrnetx.geometry.intrinsics import project_with_depth, rescale_pixels
+    from ctrnetx.geometry.intrinsics import rescale_pixels
     from ctrnetx.pipeline.detect import ZoomConfig, detect, detect_zoomed, robot_box, zoom_window
 
-    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 4), p_episode_partial=0.0)
-    generate(SynthJob(str(tmp_path), 1, seed=7, workers=1), cfg, progress=False)
-    ep_dir = str(tmp_path / "episodes" / "episode_00000")
-    ep = load_episode(ep_dir, panda.joint_names)
-    model = load_model().eval()
-    kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
-    ref, _ = project_with_depth(np.asarray(load_ground_truth(ep_dir)["T_cam_base"]), ep.intrinsics.K, kp3d)
-    images = [read_image(ep.image_path(i)) for i in range(len(ep))]
+    ep_dir, ep, model, ref, images = _full_view_episode(tmp_path, panda)
     offset = np.array([150, 40])
     small = []
     for im in images:
@@ -156,27 +144,16 @@ def test_a_robot_too_small_for_the_first_pass_is_found_by_a_search(tmp_path, pan
     its keypoints, in the large frame's pixels, as close to the truth as in the original frames.
     The same frames with the robot painted out give no window: the search finds no robot in
     what is left."""
-    import dataclasses
     import os
 
     import cv2
     import numpy as np
 
-    from ctrnetx.data.episode import load_episode
-    from ctrnetx.data.io import read_image, read_mask
-    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.data.io import read_mask
     from ctrnetx.eval.episode_eval import load_ground_truth
-    from ctrnetx.geometry.intrinsics import project_with_depth
     from ctrnetx.pipeline.detect import SearchConfig, ZoomConfig, detect, detect_in_window, search_window
 
-    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 4), p_episode_partial=0.0)
-    generate(SynthJob(str(tmp_path), 1, seed=7, workers=1), cfg, progress=False)
-    ep_dir = str(tmp_path / "episodes" / "episode_00000")
-    ep = load_episode(ep_dir, panda.joint_names)
-    model = load_model().eval()
-    kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
-    ref, _ = project_with_depth(np.asarray(load_ground_truth(ep_dir)["T_cam_base"]), ep.intrinsics.K, kp3d)
-    images = [read_image(ep.image_path(i)) for i in range(len(ep))]
+    ep_dir, ep, model, ref, images = _full_view_episode(tmp_path, panda)
     offset = np.array([700, 500])
     rng = np.random.default_rng(0)
     large, empty = [], []
@@ -231,3 +208,26 @@ def test_a_robot_too_small_for_the_first_pass_is_found_by_a_search(tmp_path, pan
     eval_pts = panda.keypoints(torch.as_tensor(big.joints), "dream").numpy()
     assert max(add_error(cal.T_cam_base, T_true, eval_pts[i]) for i in range(len(big))) < 0.05  # m
     assert run_detection(model, big, resolve_config(CalibrationConfig(detect_search_below=0.0), model), progress=False).search_window is None
+
+
+def _full_view_episode(tmp_path, panda):
+    """A rendered 4-frame full-view episode (seed 7): its folder, the loaded episode, the shipped
+    model, the reference projections `(T, K, 2)` px of the model's keypoints and the images."""
+    import dataclasses
+
+    import numpy as np
+
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.data.io import read_image
+    from ctrnetx.data.synth_writer import SynthJob, config_from_options, generate
+    from ctrnetx.eval.episode_eval import load_ground_truth
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    cfg = dataclasses.replace(config_from_options("episode", 320, 240, 4), p_episode_partial=0.0)
+    generate(SynthJob(str(tmp_path), 1, seed=7, workers=1), cfg, progress=False)
+    ep_dir = str(tmp_path / "episodes" / "episode_00000")
+    ep = load_episode(ep_dir, panda.joint_names)
+    model = load_model().eval()
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints), model.cfg.keypoint_set).numpy()
+    ref, _ = project_with_depth(np.asarray(load_ground_truth(ep_dir)["T_cam_base"]), ep.intrinsics.K, kp3d)
+    return ep_dir, ep, model, ref, [read_image(ep.image_path(i)) for i in range(len(ep))]

@@ -459,7 +459,13 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     K = intr.K
     dist = episode.distortion
     w, h = intr.width, intr.height
-    thr = cfg.reprojection_threshold * det.view_diagonal(w, h, cfg.confidence_threshold)  # the view the network saw: a small robot's detections err in fewer image pixels
+    view = det.view_diagonal(w, h, cfg.confidence_threshold) / float(np.hypot(w, h))  # share of the image the network saw
+    thr = cfg.reprojection_threshold * view * float(np.hypot(w, h))  # a small robot's detections err in fewer image pixels
+    px_scale = None  # the outline's pixel settings follow that view too (None: the image's)
+    if view < 1.0:
+        from ctrnetx.pipeline.outline import REFERENCE_WIDTH_PX
+
+        px_scale = view * w / REFERENCE_WIDTH_PX
     shrink = 1.0 if cfg.keypoint_shrink is None else float(cfg.keypoint_shrink)
     kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name, shrink=shrink).numpy()
     thr_parts = part_thresholds if part_thresholds is not None else cfg.part_threshold
@@ -491,7 +497,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                     proj, _ = project_with_depth(T, K, kp3d, dist)
                     return float((np.linalg.norm(proj - det.uv, axis=-1)[selected] < thr).mean()) if selected.any() else 0.0
 
-                T_final = _outline_step(episode, robot, T_final, summary, cfg, keypoint_agreement if cfg.outline_starts else None)
+                T_final = _outline_step(episode, robot, T_final, summary, cfg, keypoint_agreement if cfg.outline_starts else None, px_scale)
         else:
             summary["reason"] = result.reason
     else:
@@ -502,7 +508,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         if cfg.outline and any(candidates):
             from ctrnetx.pipeline.outline import OutlineConfig, align_frames
 
-            chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px), progress)
+            chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=px_scale), progress)
         frame_sources = [None] * len(episode)
         for i, j in enumerate(chosen):
             if j is not None:
@@ -570,14 +576,14 @@ def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dis
     return out
 
 
-def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, keypoint_agreement=None) -> np.ndarray:
+def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, keypoint_agreement=None, pixel_scale: float | None = None) -> np.ndarray:
     """Refine the keypoint estimate on the robot's outline (`pipeline.outline`); records what it did
     in `summary["outline"]` (with the keypoint estimate) and returns the pose to report.
     `keypoint_agreement` (pose -> share of the selected detections it explains): choose among
-    several starts first."""
+    several starts first. `pixel_scale`: `OutlineConfig.pixel_scale`."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
-    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px)
+    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale)
     T, record = align_outline(episode, robot, T_keypoints, ocfg, keypoint_agreement)
     dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
     dr = _angle_deg(T[:3, :3], T_keypoints[:3, :3])

@@ -114,6 +114,9 @@ class OutlineConfig:
     # surface points still form the outline, so they are re-projected instead (the contour moves
     # over the surface only to second order). 0: render in every round.
     rerender_px: float = 0.5
+    # every pixel setting above is multiplied by this; None: the image width / REFERENCE_WIDTH_PX.
+    # For a robot the network saw on crops, the crops' width / REFERENCE_WIDTH_PX (calibrate)
+    pixel_scale: float | None = None
 
 
 def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
@@ -268,6 +271,10 @@ class OutlineAligner:
     def close(self) -> None:
         self.renderer.close()
 
+    def pixel_scale(self, intr: Intrinsics) -> float:
+        """The factor on the config's pixel settings for images of `intr`."""
+        return self.cfg.pixel_scale if self.cfg.pixel_scale is not None else intr.width / REFERENCE_WIDTH_PX
+
     def outline(self, T: np.ndarray, q: np.ndarray, intr: Intrinsics, step_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Outline samples (points `(N, 3)` base frame, normals `(N, 2)`, links `(N,)`; see
         `outline_samples`) of configuration `q (J,)` seen from `T`: from a new render, or from
@@ -280,7 +287,7 @@ class OutlineAligner:
                 moved = 0.0 if np.allclose(T, T_last) else np.inf
             else:
                 moved = float(np.max(np.linalg.norm(project_with_depth(T, intr.K, X)[0] - project_with_depth(T_last, intr.K, X)[0], axis=1)))
-            if moved <= self.cfg.rerender_px * intr.width / REFERENCE_WIDTH_PX:
+            if moved <= self.cfg.rerender_px * self.pixel_scale(intr):
                 return X, n, link
         self.renderer.set_joints(q)
         view = self.renderer.render(intr, T, rgb=False)
@@ -313,7 +320,7 @@ class OutlineAligner:
 
     def edge_share(self, T: np.ndarray, joints: np.ndarray, gradients: list, intr: Intrinsics, within_px: float) -> float:
         """Share of the outline samples at `T` that have an edge within `within_px` along the normal."""
-        s = intr.width / REFERENCE_WIDTH_PX
+        s = self.pixel_scale(intr)
         m, total = self._matches(T, joints, gradients, intr, within_px, self.cfg.sample_step_px * s, self.cfg.min_edge)
         return len(m.points) / total if total else 0.0
 
@@ -330,7 +337,7 @@ class OutlineAligner:
         c = self.cfg
         rounds = c.rounds if rounds is None else rounds
         start_px = c.search_start_px if search_start_px is None else search_start_px
-        s = intr.width / REFERENCE_WIDTH_PX
+        s = self.pixel_scale(intr)
         grads = [image_gradient(img, c.image_blur_px * s) for img in images]
         final_px = c.search_end_px * s
         before = self.edge_share(T0, joints, grads, intr, final_px) if require_gain or uncertainty else float("nan")
@@ -371,7 +378,7 @@ class OutlineAligner:
         and whether the fit was kept (at least `frame_min_edge_gain` more on edges; else, or
         when fewer than 12 outline points find an edge, `T0` itself is returned)."""
         c = self.cfg
-        s = intr.width / REFERENCE_WIDTH_PX
+        s = self.pixel_scale(intr)
         grad = [image_gradient(image, c.image_blur_px * s)]
         final_px = c.search_end_px * s
         before = self.edge_share(T0, q[None], grad, intr, final_px)
