@@ -216,7 +216,7 @@ def _search_missing_robot(model: KeypointNet, episode: Episode, det: Detections,
     for it (`SearchConfig`) on the frames it missed and detect them again on the window found;
     in place, `det.search_window` set when found."""
     missing = np.nonzero(robot_missing(det, zoom))[0]
-    if 1.0 - len(missing) / len(det.uv) >= cfg.detect_search_below or len(missing) == 0:
+    if len(missing) == 0 or 1.0 - len(missing) / len(det.uv) >= cfg.detect_search_below:
         return
     search = SearchConfig(zoom=cfg.detect_search_zoom, min_confidence=zoom.min_confidence)
     sample = np.unique(np.linspace(0, len(missing) - 1, min(search.sample_frames, len(missing))).round().astype(int))
@@ -459,13 +459,13 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     K = intr.K
     dist = episode.distortion
     w, h = intr.width, intr.height
-    view = det.view_diagonal(w, h, cfg.confidence_threshold) / float(np.hypot(w, h))  # share of the image the network saw
-    thr = cfg.reprojection_threshold * view * float(np.hypot(w, h))  # a small robot's detections err in fewer image pixels
+    view_px = det.view_diagonal(w, h, cfg.confidence_threshold)  # of the view the network saw (the image, or crops)
+    thr = cfg.reprojection_threshold * view_px  # a small robot's detections err in fewer image pixels
     px_scale = None  # the outline's pixel settings follow that view too (None: the image's)
-    if view < 1.0:
+    if view_px < np.hypot(w, h):
         from ctrnetx.pipeline.outline import REFERENCE_WIDTH_PX
 
-        px_scale = view * w / REFERENCE_WIDTH_PX
+        px_scale = view_px / float(np.hypot(w, h)) * w / REFERENCE_WIDTH_PX
     shrink = 1.0 if cfg.keypoint_shrink is None else float(cfg.keypoint_shrink)
     kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name, shrink=shrink).numpy()
     thr_parts = part_thresholds if part_thresholds is not None else cfg.part_threshold
