@@ -308,3 +308,29 @@ def test_the_keep_rule_counts_edges_at_the_alignments_precision(episode_dir, pan
         aligner.close()
     assert record["kept"] and record["edge_share_within_keep_px_after"] > record["edge_share_within_keep_px_before"] + 0.08
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.5 * np.linalg.norm(T_off[:3, 3] - T_true[:3, 3])
+
+
+def test_the_radius_and_the_outline_pixels_follow_the_view_the_network_saw(episode_dir, panda):
+    """Detections made on crops half the image's size (a small robot's second pass) halve the
+    RANSAC radius and the outline alignment's pixel settings; detections on the whole image keep
+    the image's. Both poses land on the truth (true keypoint projections)."""
+    import torch
+
+    from ctrnetx.geometry.intrinsics import project_with_depth
+    from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections
+    from ctrnetx.pipeline.detect import Detections
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints), "dense").numpy()
+    uv, _ = project_with_depth(T_true, ep.intrinsics.K, kp3d)
+    n, k = uv.shape[:2]
+    w, h = ep.intrinsics.width, ep.intrinsics.height
+    cfg = CalibrationConfig(bootstrap=0, keypoint_shrink=1.0, outline_starts=False)
+    for share in (1.0, 0.5):
+        windows = np.tile(np.array([0, 0, round(w * share), round(h * share)]), (n, 1))
+        det = Detections(uv, np.ones((n, k)), np.ones((n, 3)), np.zeros((n, 8, 8)), np.full(n, share < 1), None, windows)
+        cal = calibrate_from_detections(ep, panda, "dense", list(panda.part_names), det, cfg)
+        assert abs(cal.summary["reprojection_threshold_px"] - 0.04 * np.hypot(w * share, h * share)) < 0.5
+        assert abs(cal.summary["outline"]["pixel_scale"] - share * w / 320) < 0.01
+        assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["add_m"] < 0.005

@@ -550,6 +550,7 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
             record["starts"] = starts
             record["start"] = next(r["start"] for r in starts if r["chosen"])
         record["renders"] = aligner.renders
+        record["pixel_scale"] = aligner.pixel_scale(episode.intrinsics)
         record["seconds"] = round(time.perf_counter() - t0, 2)
     finally:
         aligner.close()
