@@ -334,3 +334,26 @@ def test_the_radius_and_the_outline_pixels_follow_the_view_the_network_saw(episo
         assert abs(cal.summary["reprojection_threshold_px"] - 0.04 * np.hypot(w * share, h * share)) < 0.5
         assert abs(cal.summary["outline"]["pixel_scale"] - share * w / 320) < 0.01
         assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["add_m"] < 0.005
+
+
+def test_a_wide_view_is_aligned_on_downscaled_images_with_the_same_result(episode_dir, panda):
+    """`working_view` downscales only views wider than `max_view_width_px` (the image, or the
+    crops `pixel_scale` stands for), with the pixel settings along; aligned at half the
+    resolution, a wrong pose still lands on the robot's edges."""
+    from ctrnetx.geometry.intrinsics import Intrinsics
+    from ctrnetx.pipeline.outline import working_view
+
+    hd = Intrinsics(900.0, 900.0, 639.5, 479.5, 1280, 960)
+    intr, cfg = working_view(hd, OutlineConfig())
+    assert (intr.width, intr.height) == (640, 480) and abs(intr.fx - 450.0) < 1e-9 and cfg.pixel_scale == 2.0
+    assert working_view(hd, OutlineConfig(pixel_scale=1.0)) == (hd, OutlineConfig(pixel_scale=1.0))  # crops 320 px wide: as they are
+    assert working_view(hd, OutlineConfig(max_view_width_px=0))[0] == hd
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = _moved(T_true, 2.0, 0.04)
+    before = episode_errors(T0, T_true, panda, ep.joints)
+    T, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, max_view_width_px=ep.intrinsics.width / 2))
+    after = episode_errors(T, T_true, panda, ep.joints)
+    assert record["image_size"] == [ep.intrinsics.width // 2, ep.intrinsics.height // 2]
+    assert record["kept"] and after["add_m"] < 0.3 * before["add_m"] and after["add_m"] < 0.012, (before, after)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 from ctrnetx.data.episode import Episode
 from ctrnetx.data.io import read_image
 from ctrnetx.errors import InputError
-from ctrnetx.geometry.intrinsics import Intrinsics, project_with_depth
+from ctrnetx.geometry.intrinsics import Intrinsics, project_with_depth, rescale_pixels
 from ctrnetx.robot.model import Robot
 
 REFERENCE_WIDTH_PX = 320  # the image width the pixel settings below are given at
@@ -117,6 +117,10 @@ class OutlineConfig:
     # every pixel setting above is multiplied by this; None: the image width / REFERENCE_WIDTH_PX.
     # For a robot the network saw on crops, the crops' width / REFERENCE_WIDTH_PX (calibrate)
     pixel_scale: float | None = None
+    # a view wider than this (px: the image, or the crops by pixel_scale) is aligned on images
+    # downscaled to it, and the pixel settings with them: rendering outlines of a 1280x960 image
+    # took 195 s for panda_1's batch outline, while 640 px gave the same accuracy (README); 0: never
+    max_view_width_px: float = 640.0
 
 
 def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
@@ -416,16 +420,31 @@ class OutlineAligner:
         return out
 
 
-def episode_frames(episode: Episode, frames: list[int]) -> list[np.ndarray]:
-    """The RGB images of `frames`, undistorted when the episode has lens distortion."""
+def episode_frames(episode: Episode, frames: list[int], size: tuple[int, int] | None = None) -> list[np.ndarray]:
+    """The RGB images of `frames`, undistorted when the episode has lens distortion, resized to
+    `size` (w, h) when given."""
     images = []
     dist = episode.distortion
     for i in frames:
         img = read_image(episode.image_path(i))
         if dist is not None and np.any(dist != 0):
             img = cv2.undistort(img, episode.intrinsics.K, dist)
+        if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+            img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
         images.append(img)
     return images
+
+
+def working_view(intr: Intrinsics, cfg: OutlineConfig) -> tuple[Intrinsics, OutlineConfig]:
+    """The intrinsics and config the alignment works at: the image's, or, where its view (the
+    image, or the crops `cfg.pixel_scale` stands for) is wider than `cfg.max_view_width_px`, those
+    of the image downscaled to that width, with the pixel settings scaled along."""
+    view_w = cfg.pixel_scale * REFERENCE_WIDTH_PX if cfg.pixel_scale is not None else float(intr.width)
+    if cfg.max_view_width_px <= 0 or view_w <= cfg.max_view_width_px:
+        return intr, cfg
+    s = cfg.max_view_width_px / view_w
+    work = intr.resized(max(1, round(intr.width * s)), max(1, round(intr.height * s)))
+    return work, replace(cfg, pixel_scale=view_w * (work.width / intr.width) / REFERENCE_WIDTH_PX)
 
 
 def robot_centre(robot: Robot, joints: np.ndarray) -> np.ndarray:
@@ -527,30 +546,33 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     cfg = cfg or OutlineConfig()
     t0 = time.perf_counter()
     frames = representative_frames(episode.joints, cfg.max_frames)
+    intr, cfg = working_view(episode.intrinsics, cfg)
+    size = (intr.width, intr.height)
     aligner = OutlineAligner(robot, cfg)
     try:
         starts = None
         other_start = False
         if keypoint_agreement is not None and (cfg.start_depth_scales or cfg.start_rotations_deg):
             few = representative_frames(episode.joints, cfg.start_frames)
-            starts, T_start = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few), episode.intrinsics, keypoint_agreement)
+            starts, T_start = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few, size), intr, keypoint_agreement)
             other_start = not starts[0]["chosen"]
-        images = episode_frames(episode, frames)
+        images = episode_frames(episode, frames, size)
         if other_start:
             # the winner was already aligned briefly: refine it on all configurations, in a
             # narrower search
-            T, record = aligner.align(T_start, episode.joints[frames], images, episode.intrinsics, search_start_px=cfg.start_search_px, require_gain=False)
+            T, record = aligner.align(T_start, episode.joints[frames], images, intr, search_start_px=cfg.start_search_px, require_gain=False)
         if not other_start or not record["kept"]:
             if other_start:
                 # too few edges near the chosen start over all configurations: the keypoint estimate's turn
                 for r in starts:
                     r["chosen"] = r is starts[0]
-            T, record = aligner.align(T0, episode.joints[frames], images, episode.intrinsics)
+            T, record = aligner.align(T0, episode.joints[frames], images, intr)
         if starts is not None:
             record["starts"] = starts
             record["start"] = next(r["start"] for r in starts if r["chosen"])
         record["renders"] = aligner.renders
-        record["pixel_scale"] = aligner.pixel_scale(episode.intrinsics)
+        record["pixel_scale"] = aligner.pixel_scale(intr)
+        record["image_size"] = [intr.width, intr.height]  # where the alignment worked
         record["seconds"] = round(time.perf_counter() - t0, 2)
     finally:
         aligner.close()
@@ -583,6 +605,9 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
         # the images are undistorted before their edges are used: so are the detections
         K = episode.intrinsics.K
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, dist, P=K).reshape(uv.shape)
+    intr, cfg = working_view(episode.intrinsics, cfg)
+    if intr.width != episode.intrinsics.width or intr.height != episode.intrinsics.height:
+        uv = rescale_pixels(uv, intr.width / episode.intrinsics.width, intr.height / episode.intrinsics.height)
     records = []
     wins: dict[str, int] = {}
     fits = 0
@@ -590,10 +615,10 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     aligner = OutlineAligner(robot, cfg)
     try:
         for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
-            image = episode_frames(episode, [i])[0]
+            image = episode_frames(episode, [i], (intr.width, intr.height))[0]
             best = None
             for j, (label, T0, used) in enumerate(candidates[i]):
-                T, rec = aligner.align_frame(T0, episode.joints[i], image, episode.intrinsics, points[i][used], uv[i][used])
+                T, rec = aligner.align_frame(T0, episode.joints[i], image, intr, points[i][used], uv[i][used])
                 fits += 1
                 share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
                 if best is None or share > best[0]:
