@@ -547,7 +547,7 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     t0 = time.perf_counter()
     frames = representative_frames(episode.joints, cfg.max_frames)
     intr, cfg = working_view(episode.intrinsics, cfg)
-    size = (intr.width, intr.height)
+    size = None if intr is episode.intrinsics else (intr.width, intr.height)  # images as they are, or downscaled
     aligner = OutlineAligner(robot, cfg)
     try:
         starts = None
@@ -606,7 +606,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
         K = episode.intrinsics.K
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, dist, P=K).reshape(uv.shape)
     intr, cfg = working_view(episode.intrinsics, cfg)
-    if intr.width != episode.intrinsics.width or intr.height != episode.intrinsics.height:
+    size = None if intr is episode.intrinsics else (intr.width, intr.height)  # images as they are, or downscaled
+    if size is not None:
         uv = rescale_pixels(uv, intr.width / episode.intrinsics.width, intr.height / episode.intrinsics.height)
     records = []
     wins: dict[str, int] = {}
@@ -615,7 +616,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     aligner = OutlineAligner(robot, cfg)
     try:
         for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
-            image = episode_frames(episode, [i], (intr.width, intr.height))[0]
+            image = episode_frames(episode, [i], size)[0]
             best = None
             for j, (label, T0, used) in enumerate(candidates[i]):
                 T, rec = aligner.align_frame(T0, episode.joints[i], image, intr, points[i][used], uv[i][used])
