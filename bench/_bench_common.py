@@ -15,7 +15,7 @@ from ctrnetx.data.episode import Episode
 from ctrnetx.eval.metrics import mask_iou
 from ctrnetx.models.store import default_model_path
 from ctrnetx.geometry.intrinsics import project_with_depth
-from ctrnetx.pipeline.calibrate import CalibrationConfig, run_detection
+from ctrnetx.pipeline.calibrate import CalibrationConfig, run_detection, search_config
 from ctrnetx.pipeline.detect import Detections
 
 
@@ -46,7 +46,7 @@ def _cache_key(model_path: str | None, episode_dir: str, cfg: CalibrationConfig)
         digest = hashlib.sha256(f.read()).hexdigest()[:16]
     fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}" + (f"|{cfg.detect_input_scale:g}" if cfg.detect_input_scale != 1.0 else "") + (
         f"|zoom{cfg.detect_zoom_below:g}" if cfg.detect_zoom_below > 0 else "") + (
-        f"|search{cfg.detect_search_below:g}:{cfg.detect_search_zoom:g}" if cfg.detect_zoom_below > 0 and cfg.detect_search_below > 0 and cfg.detect_search_zoom > 0 else "")
+        f"|search{cfg.detect_search_below:g}:{cfg.detect_search_zoom:g}" if search_config(cfg) is not None else "")
     return hashlib.sha256(fields.encode()).hexdigest()[:20]
 
 

@@ -179,6 +179,14 @@ def zoom_config(cfg: CalibrationConfig) -> ZoomConfig | None:
     return ZoomConfig(below=cfg.detect_zoom_below, min_confidence=cfg.confidence_threshold) if cfg.detect_zoom_below > 0 else None
 
 
+def search_config(cfg: CalibrationConfig) -> SearchConfig | None:
+    """The search for a robot the first pass misses that `cfg` asks for (`detect_search_below`,
+    `detect_search_zoom`; only with the second pass), None for none."""
+    if zoom_config(cfg) is None or cfg.detect_search_below <= 0 or cfg.detect_search_zoom <= 0:
+        return None
+    return SearchConfig(zoom=cfg.detect_search_zoom, min_confidence=cfg.confidence_threshold)
+
+
 def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, bar, part_classifier=None) -> Detections:
     intr = episode.intrinsics
     parts = []
@@ -202,23 +210,22 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
         bar.update(len(imgs))
     fields = ("uv", "confidence", "part_prob", "mask_prob", "zoomed")
     det = Detections(*(np.concatenate([getattr(d, f) for d in parts]) for f in fields), windows=np.concatenate([d.windows for d in parts]))
-    zoom = zoom_config(cfg)
-    if zoom is not None and cfg.detect_search_below > 0 and cfg.detect_search_zoom > 0:
+    search = search_config(cfg)
+    if search is not None:
         part_prob = det.part_prob.copy()
-        _search_missing_robot(model, episode, det, cfg, zoom, bar)
+        _search_missing_robot(model, episode, det, cfg, zoom_config(cfg), search, bar)
         if part_classifier is not None:
             det.part_prob = part_prob  # the classifier's, on the full images
     return det
 
 
-def _search_missing_robot(model: KeypointNet, episode: Episode, det: Detections, cfg: CalibrationConfig, zoom: ZoomConfig, bar) -> None:
+def _search_missing_robot(model: KeypointNet, episode: Episode, det: Detections, cfg: CalibrationConfig, zoom: ZoomConfig, search: SearchConfig, bar) -> None:
     """Where the first pass finds the robot in too few frames (`cfg.detect_search_below`), search
     for it (`SearchConfig`) on the frames it missed and detect them again on the window found;
     in place, `det.search_window` set when found."""
     missing = np.nonzero(robot_missing(det, zoom))[0]
     if len(missing) == 0 or 1.0 - len(missing) / len(det.uv) >= cfg.detect_search_below:
         return
-    search = SearchConfig(zoom=cfg.detect_search_zoom, min_confidence=zoom.min_confidence)
     sample = np.unique(np.linspace(0, len(missing) - 1, min(search.sample_frames, len(missing))).round().astype(int))
     bar.set_postfix_str("searching for a small robot")
     window = search_window(model, [read_image(episode.image_path(int(missing[j]))) for j in sample], search, zoom, cfg.decoder, cfg.detect_input_scale)

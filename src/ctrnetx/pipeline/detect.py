@@ -155,10 +155,10 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
         return first
     h, w = images[0].shape[:2]
     size = network_input_size(model, w, h, input_scale)
-    found = (first.confidence >= zoom.min_confidence).sum(1)
+    missing = robot_missing(first, zoom)
     todo = []
     for i, m in enumerate(first.mask_prob):
-        if found[i] < zoom.min_keypoints:
+        if missing[i]:
             continue
         box = robot_box(m, w, h, zoom.min_mask_pixels)
         win = zoom_window(box, w, h, zoom) if box is not None else None
