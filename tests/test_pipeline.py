@@ -261,3 +261,43 @@ def test_search_tiles_cover_the_image_and_a_window_never_zooms_out_or_leaves_it(
     assert window_around((0, 0, 320, 240), 320, 240, 0.6, 3.0) == (0, 0, 320, 240)  # never farther than the image
     x0, y0, cw, ch = window_around((300, 220, 319, 239), 320, 240, 0.6, 3.0)
     assert (cw, ch) == (107, 80) and x0 + cw == 320 and y0 + ch == 240  # 3x closer at most, inside the image
+
+
+def test_an_outline_fit_the_keypoints_contradict_is_dropped_and_called_doubtful(episode_dir, panda, monkeypatch):
+    """The episode alignment's pose is reported only while it explains about as many selected
+    detections as the keypoint estimate (`outline_max_agreement_loss`); a fit turned 10 deg away
+    (a wrong fit on a small robot) is dropped, the keypoint estimate reported, the verdict doubtful."""
+    import cv2
+
+    import ctrnetx.pipeline.outline as outline
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 0.3, 0.0)
+    fitted = {}
+
+    def fake_align(episode, robot, T0, cfg=None, keypoint_agreement=None):
+        T = fitted["pose"](T0)
+        return T, {"frames": 4, "edge_share_before": 0.9, "edge_share_after": 0.95, "points": 500, "kept": True, "sigma_translation_m": 0.001, "sigma_rotation_deg": 0.1}
+
+    monkeypatch.setattr(outline, "align_outline", fake_align)
+    cfg = CalibrationConfig(bootstrap=0)
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(10.0), 0.0]))[0]
+    fitted["pose"] = lambda T0: turn @ T0
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    o = cal.summary["outline"]
+    assert o["contradicts_keypoints"] and not o["kept"]
+    assert o["keypoint_agreement_before"] - o["keypoint_agreement_after"] > cfg.outline_max_agreement_loss
+    assert np.allclose(cal.T_cam_base, np.array(o["T_cam_base_keypoints"]))
+    assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["translation_m"] < 0.005
+    assert cal.summary["verdict"]["label"] == "doubtful"
+    assert any("two cues disagree" in r for r in cal.summary["verdict"]["reasons"])
+    shift = np.eye(4)
+    shift[0, 3] = 0.001
+    fitted["pose"] = lambda T0: shift @ T0  # 1 mm: the keypoints still agree, the fit is reported
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    o = cal.summary["outline"]
+    assert o["kept"] and not o.get("contradicts_keypoints")
+    assert np.allclose(cal.T_cam_base, shift @ np.array(o["T_cam_base_keypoints"]))
+    assert cal.summary["uncertainty"]["sigma_source"] == "outline"

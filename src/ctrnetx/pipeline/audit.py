@@ -34,8 +34,7 @@ from ctrnetx.data.episode import load_episode, robot_ref_of
 from ctrnetx.data.io import read_image, write_atomic_bytes, write_csv, write_image
 from ctrnetx.errors import InputError
 from ctrnetx.eval.metrics import mask_iou, rotation_error_deg, translation_error_m
-from ctrnetx.geometry.intrinsics import project_with_depth
-from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_and_detections, calibration_json, resolve_config, zoom_config
+from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_and_detections, calibration_json, keypoint_agreement, resolve_config, zoom_config
 from ctrnetx.pipeline.detect import detect_in_window, detect_zoomed, robot_missing
 from ctrnetx.pipeline.engines import map_tasks
 from ctrnetx.pipeline.many import EpisodeTask, cached_model, cached_robot, episode_tasks, reusable_result, run_key, use_threads
@@ -61,14 +60,6 @@ class AuditConfig:
 class Evidence:
     keypoints_agree: float  # share of selected detections within the radius of their projection
     mask_iou: float  # mean IoU of the rendered robot with the network mask over the sampled frames
-
-
-def keypoint_agreement(T: np.ndarray, kp3d: np.ndarray, uv: np.ndarray, selected: np.ndarray, K: np.ndarray, dist, radius_px: float) -> float:
-    """Share of `selected (T, K)` detections `uv (T, K, 2)` px within `radius_px` of the projection
-    of `kp3d (T, K, 3)` (base frame, m) under `T`; NaN when none is selected."""
-    proj, z = project_with_depth(T, K, kp3d, dist)
-    close = (np.linalg.norm(proj - uv, axis=-1) < radius_px) & (z > 0)
-    return float(close[selected].mean()) if selected.any() else float("nan")
 
 
 def silhouette_agreement(renderer, robot, episode, T: np.ndarray, frames: list[int], masks: np.ndarray) -> float:

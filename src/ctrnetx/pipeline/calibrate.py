@@ -77,6 +77,12 @@ class CalibrationConfig:
     # the episode alignment is kept only when no less of its outline has an edge within this
     # radius (px at 320 px width) than at its start (`OutlineConfig.keep_within_px`)
     outline_keep_within_px: float = 1.0
+    # ... and dropped (the keypoint estimate reported, the verdict doubtful) when its pose
+    # reprojects within the RANSAC radius this share fewer of the selected detections than the
+    # keypoint estimate: the outline then fits a pose the keypoints contradict (over 51 episodes
+    # whose alignment was kept, panda_1 and 50 synthetic or shrunk ones: losses up to 0.19 where
+    # it helped, 0.34-1.0 on the 8 it dropped, 7 of which it had made worse; README, trust)
+    outline_max_agreement_loss: float = 0.3
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -357,8 +363,9 @@ def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: in
 
 def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     """`{"label": "good" | "usable" | "doubtful", "reasons": [...]}` from a batch summary: the
-    reported 1-sigma (translation and rotation) against the thresholds in `cfg`, and the share of
-    frames whose keypoints the estimate rests on."""
+    reported 1-sigma (translation and rotation) against the thresholds in `cfg`, the share of
+    frames whose keypoints the estimate rests on, and whether the outline alignment contradicted
+    the keypoints or found few edges."""
     unc = summary.get("uncertainty", {})
     t = unc.get("sigma_translation_m", float("nan"))
     r = unc.get("sigma_rotation_deg", float("nan"))
@@ -374,6 +381,10 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
         label = "doubtful"
         reasons.append(f"only {summary['frames_used']} of {summary['frames_total']} frames have keypoints the estimate agrees with")
     outline = summary.get("outline")
+    if outline and outline.get("contradicts_keypoints"):
+        label = "doubtful"
+        reasons.append(f"the robot's outline fits a pose that only {100 * outline['keypoint_agreement_after']:.0f} % of the selected detections agree with "
+                       f"(the keypoint estimate: {100 * outline['keypoint_agreement_before']:.0f} %): the two cues disagree, the keypoint estimate is reported")
     if outline and outline["kept"] and outline["edge_share_after"] < outline["min_edge_share"]:
         label = "doubtful"
         reasons.append(f"only {100 * outline['edge_share_after']:.0f} % of the robot's rendered outline lies on image edges (doubtful below {100 * outline['min_edge_share']:.0f} %)")
@@ -497,14 +508,12 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 shrink_points = tuple(robot.keypoints(q, kps.name, shrink=shrink + d * cfg.keypoint_shrink_std).numpy() for d in (-1, 1))
             summary["uncertainty"] = uncertainty(result, T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap, shrink_points)
             if cfg.outline:
-                selected = vis.keypoint_ok
 
-                def keypoint_agreement(T: np.ndarray) -> float:
+                def agreement(T: np.ndarray) -> float:
                     """Share of the selected detections that `T` reprojects within the RANSAC radius."""
-                    proj, _ = project_with_depth(T, K, kp3d, dist)
-                    return float((np.linalg.norm(proj - det.uv, axis=-1)[selected] < thr).mean()) if selected.any() else 0.0
+                    return keypoint_agreement(T, kp3d, det.uv, vis.keypoint_ok, K, dist, thr)
 
-                T_final = _outline_step(episode, robot, T_final, summary, cfg, keypoint_agreement if cfg.outline_starts else None, px_scale)
+                T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, px_scale)
         else:
             summary["reason"] = result.reason
     else:
@@ -551,6 +560,14 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts, frame_sources if single else None)
 
 
+def keypoint_agreement(T: np.ndarray, kp3d: np.ndarray, uv: np.ndarray, selected: np.ndarray, K: np.ndarray, dist, radius_px: float) -> float:
+    """Share of `selected (T, K)` detections `uv (T, K, 2)` px within `radius_px` of the projection
+    of `kp3d (T, K, 3)` (base frame, m) under `T`; NaN when none is selected."""
+    proj, z = project_with_depth(T, K, kp3d, dist)
+    close = (np.linalg.norm(proj - uv, axis=-1) < radius_px) & (z > 0)
+    return float(close[selected].mean()) if selected.any() else float("nan")
+
+
 def _used_mask(selection: np.ndarray, inliers: np.ndarray) -> np.ndarray:
     """The keypoints a PnP rests on, shaped like its `selection`: its `inliers` (one per selected keypoint)."""
     used = np.zeros_like(selection, dtype=bool)
@@ -583,15 +600,25 @@ def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dis
     return out
 
 
-def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, keypoint_agreement=None, pixel_scale: float | None = None) -> np.ndarray:
+def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, agreement, pixel_scale: float | None = None) -> np.ndarray:
     """Refine the keypoint estimate on the robot's outline (`pipeline.outline`); records what it did
     in `summary["outline"]` (with the keypoint estimate) and returns the pose to report.
-    `keypoint_agreement` (pose -> share of the selected detections it explains): choose among
-    several starts first. `pixel_scale`: `OutlineConfig.pixel_scale`."""
+    `agreement` (pose -> share of the selected detections it explains): with `cfg.outline_starts`,
+    choose among several starts first; the alignment is dropped when its pose explains
+    `cfg.outline_max_agreement_loss` fewer of them than the keypoint estimate.
+    `pixel_scale`: `OutlineConfig.pixel_scale`."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
     ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale)
-    T, record = align_outline(episode, robot, T_keypoints, ocfg, keypoint_agreement)
+    T, record = align_outline(episode, robot, T_keypoints, ocfg, agreement if cfg.outline_starts else None)
+    before, after = agreement(T_keypoints), agreement(T)
+    record["keypoint_agreement_before"], record["keypoint_agreement_after"] = round(before, 4), round(after, 4)
+    record["max_agreement_loss"] = cfg.outline_max_agreement_loss
+    if record["kept"] and before - after > cfg.outline_max_agreement_loss:
+        # the outline found a pose the keypoints contradict (a wrong fit on a small or hidden
+        # robot): the two cues disagree, the keypoint estimate is reported
+        record["kept"], record["contradicts_keypoints"], record["T_cam_base_outline"] = False, True, T.tolist()
+        T = T_keypoints
     dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
     dr = _angle_deg(T[:3, :3], T_keypoints[:3, :3])
     summary["outline"] = {**record, "min_edge_share": ocfg.min_edge_share, "moved_translation_m": dt, "moved_rotation_deg": dr, "T_cam_base_keypoints": T_keypoints.tolist()}
