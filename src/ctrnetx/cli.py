@@ -176,7 +176,7 @@ def _print_calibration(res: dict) -> None:
             typer.echo(f"outline: {100 * o['edge_share_before']:.0f} % -> {100 * o['edge_share_after']:.0f} % of the rendered outline on image edges in {o['frames']} configurations; "
                        f"moved the keypoint estimate by {o['moved_translation_m'] * 1000:.1f} mm / {o['moved_rotation_deg']:.2f} deg ({o['seconds']:.1f} s)")
         elif o.get("contradicts_keypoints"):
-            typer.echo(f"outline: not used (its pose explains {100 * o['keypoint_agreement_after']:.0f} % of the selected detections, the keypoint estimate {100 * o['keypoint_agreement_before']:.0f} %)")
+            typer.echo(f"outline: not used (its pose explains {100 * o['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on, the keypoint estimate {100 * o['keypoint_agreement_before']:.0f} %)")
         else:
             typer.echo(f"outline: not used (the outline matched image edges no better than the keypoint estimate: {100 * o['edge_share_after']:.0f} % vs {100 * o['edge_share_before']:.0f} %)")
     if "frame_outline" in res:

@@ -78,8 +78,8 @@ class CalibrationConfig:
     # radius (px at 320 px width) than at its start (`OutlineConfig.keep_within_px`)
     outline_keep_within_px: float = 1.0
     # ... and dropped (the keypoint estimate reported, the verdict doubtful) when its pose
-    # reprojects within the RANSAC radius this share fewer of the selected detections than the
-    # keypoint estimate: the outline then fits a pose the keypoints contradict (over 51 episodes
+    # reprojects within the RANSAC radius this share fewer of the detections the keypoint
+    # estimate rests on than that estimate: the outline then fits a pose the keypoints contradict (over 51 episodes
     # whose alignment was kept, panda_1 and 50 synthetic or shrunk ones: losses up to 0.19 where
     # it helped, 0.34-1.0 on the 8 it dropped, 7 of which it had made worse; README, trust)
     outline_max_agreement_loss: float = 0.3
@@ -383,7 +383,7 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     outline = summary.get("outline")
     if outline and outline.get("contradicts_keypoints"):
         label = "doubtful"
-        reasons.append(f"the robot's outline fits a pose that only {100 * outline['keypoint_agreement_after']:.0f} % of the selected detections agree with "
+        reasons.append(f"the robot's outline fits a pose that only {100 * outline['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on agree with "
                        f"(the keypoint estimate: {100 * outline['keypoint_agreement_before']:.0f} %): the two cues disagree, the keypoint estimate is reported")
     if outline and outline["kept"] and outline["edge_share_after"] < outline["min_edge_share"]:
         label = "doubtful"
@@ -509,11 +509,12 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
             summary["uncertainty"] = uncertainty(result, T_final, kp3d, det.uv, det.confidence, used, K, dist, cfg.bootstrap, shrink_points)
             if cfg.outline:
 
-                def agreement(T: np.ndarray) -> float:
-                    """Share of the selected detections that `T` reprojects within the RANSAC radius."""
-                    return keypoint_agreement(T, kp3d, det.uv, vis.keypoint_ok, K, dist, thr)
+                def agreement(T: np.ndarray, among: np.ndarray = vis.keypoint_ok) -> float:
+                    """Share of the detections `among (T, K)` (default: the selected ones) that `T`
+                    reprojects within the RANSAC radius."""
+                    return keypoint_agreement(T, kp3d, det.uv, among, K, dist, thr)
 
-                T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, px_scale)
+                T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, used, px_scale)
         else:
             summary["reason"] = result.reason
     else:
@@ -600,18 +601,19 @@ def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dis
     return out
 
 
-def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, agreement, pixel_scale: float | None = None) -> np.ndarray:
+def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, agreement, used: np.ndarray, pixel_scale: float | None = None) -> np.ndarray:
     """Refine the keypoint estimate on the robot's outline (`pipeline.outline`); records what it did
     in `summary["outline"]` (with the keypoint estimate) and returns the pose to report.
-    `agreement` (pose -> share of the selected detections it explains): with `cfg.outline_starts`,
-    choose among several starts first; the alignment is dropped when its pose explains
-    `cfg.outline_max_agreement_loss` fewer of them than the keypoint estimate.
+    `agreement(T, among=selected)`: share of the detections `among` that pose `T` explains; with
+    `cfg.outline_starts`, several starts are compared on the selected detections first. The
+    alignment is dropped when its pose explains `cfg.outline_max_agreement_loss` fewer of the
+    detections the keypoint estimate rests on (`used (T, K)`) than that estimate.
     `pixel_scale`: `OutlineConfig.pixel_scale`."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
     ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale)
     T, record = align_outline(episode, robot, T_keypoints, ocfg, agreement if cfg.outline_starts else None)
-    before, after = agreement(T_keypoints), agreement(T)
+    before, after = agreement(T_keypoints, used), agreement(T, used)
     record["keypoint_agreement_before"], record["keypoint_agreement_after"] = round(before, 4), round(after, 4)
     record["max_agreement_loss"] = cfg.outline_max_agreement_loss
     if record["kept"] and before - after > cfg.outline_max_agreement_loss:
