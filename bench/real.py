@@ -65,6 +65,17 @@ def score_episode(path: str, model, model_path: str | None, cfg_batch: Calibrati
     row["batch"]["sigma_covers_error"] = bool(np.isfinite(sigma) and row["batch"]["translation_m"] <= sigma)
     row["batch"]["verdict"] = batch.summary.get("verdict", {}).get("label", "-")
     row["batch"]["outline_start"] = batch.summary.get("outline", {}).get("start", "-")
+    outline = batch.summary.get("outline")
+    if outline is not None:
+        # the outline against the keypoint estimate it started from: the keypoints each pose
+        # explains, and each pose's ADD (the dropped fit's too)
+        fitted = outline.get("T_cam_base_outline", batch.T_cam_base.tolist() if outline["kept"] else None)
+        row["batch"]["outline_check"] = {
+            "kept": bool(outline["kept"]), "contradicts_keypoints": bool(outline.get("contradicts_keypoints", False)),
+            "agreement_before": outline["keypoint_agreement_before"], "agreement_after": outline["keypoint_agreement_after"],
+            "keypoint_estimate_add_m": float(np.mean([add_error(np.array(outline["T_cam_base_keypoints"]), T_true, p) for p in dream])),
+            "outline_add_m": float(np.mean([add_error(np.array(fitted), T_true, p) for p in dream])) if fitted is not None else float("nan"),
+        }
     single = calibrate_from_detections(ep, robot, kps.name, list(model.cfg.part_names), det, cfg_single)
     s_adds = [add_error(T, T_true, p) for T, p in zip(single.T_frames, dream)]
     row["single"] = summarize_add(s_adds)
@@ -138,6 +149,15 @@ def print_tables(rows: list[dict]) -> None:
         vs = [r["single_verdicts"] for r in rows]
         m = lambda k: float(np.nanmedian([v[k] for v in vs]))  # noqa: E731
         print(f"| **all {len(rows)}: median over episodes** | - | {pct(m('doubtful_share'))} | {_mm(m('median_add_usable_m'))} / {_mm(m('median_add_doubtful_m'))} | {pct(m('far_flagged'))} | {pct(m('near_flagged'))} | {_mm(m('combined_add_m'))} ({_mm(m('combined_all_add_m'))}) |")
+    checked = [r for r in rows if "outline_check" in r["batch"]]
+    if checked:
+        print("\nbatch: the outline alignment against the keypoint estimate it started from (share of the keypoints that estimate rests on each pose explains; mean ADD of each pose, the outline's also where it was dropped):")
+        print("| episode | agreement keypoint estimate / outline pose | loss | outline | ADD keypoint estimate / outline pose mm |")
+        print("|---|---|---|---|---|")
+        for r in checked:
+            c = r["batch"]["outline_check"]
+            state = "dropped: contradicts the keypoints" if c["contradicts_keypoints"] else ("kept" if c["kept"] else "not kept")
+            print(f"| {r['episode']} | {100 * c['agreement_before']:.1f} / {100 * c['agreement_after']:.1f} % | {c['agreement_before'] - c['agreement_after']:.3f} | {state} | {_mm(c['keypoint_estimate_add_m'])} / {_mm(c['outline_add_m'])} |")
     t = [r["detect_s"] for r in rows if r["detect_s"] is not None]
     print(f"\nbatch solve {np.mean([r['batch_solve_s'] for r in rows]):.2f} s per episode" + (f"; detection {np.mean(t):.1f} s per episode (not cached)" if t else ""))
 
