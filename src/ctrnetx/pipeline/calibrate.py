@@ -79,9 +79,10 @@ class CalibrationConfig:
     outline_keep_within_px: float = 1.0
     # ... and dropped (the keypoint estimate reported, the verdict doubtful) when its pose
     # reprojects within the RANSAC radius this share fewer of the detections the keypoint
-    # estimate rests on than that estimate: the outline then fits a pose the keypoints contradict (over 51 episodes
-    # whose alignment was kept, panda_1 and 50 synthetic or shrunk ones: losses up to 0.19 where
-    # it helped, 0.34-1.0 on the 8 it dropped, 7 of which it had made worse; README, trust)
+    # estimate rests on than that estimate: the outline then fits a pose the keypoints
+    # contradict. Over 51 episodes whose alignment was kept (panda_1 and 50 synthetic or shrunk
+    # ones) the loss was at most 0.19 where it helped and 0.34-1.0 on the 8 it now drops, 7 of
+    # which it had made worse (docs/error_budget.md)
     outline_max_agreement_loss: float = 0.3
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
