@@ -264,9 +264,10 @@ def test_search_tiles_cover_the_image_and_a_window_never_zooms_out_or_leaves_it(
 
 
 def test_an_outline_fit_the_keypoints_contradict_is_dropped_and_called_doubtful(episode_dir, panda, monkeypatch):
-    """The episode alignment's pose is reported only while it explains about as many selected
-    detections as the keypoint estimate (`outline_max_agreement_loss`); a fit turned 10 deg away
-    (a wrong fit on a small robot) is dropped, the keypoint estimate reported, the verdict doubtful."""
+    """The episode alignment's pose is reported only while it explains about as many of the
+    keypoints the keypoint estimate rests on as that estimate (`outline_max_agreement_loss`); a
+    fit turned 10 deg away (a wrong fit on a small robot) is dropped, the keypoint estimate
+    reported, the verdict doubtful."""
     import cv2
 
     import ctrnetx.pipeline.outline as outline
