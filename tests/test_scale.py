@@ -51,6 +51,15 @@ def dataset(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="module")
+def calibrated(dataset, tmp_path_factory):
+    """`calibrate_all` on the dataset with the default settings: its output folder (read, never
+    written, by the tests that use it)."""
+    out = tmp_path_factory.mktemp("calibrated")
+    calibrate_all(str(dataset), str(out), CalibrationConfig(), progress=False)
+    return out
+
+
 def _poses(out) -> dict:
     poses = {}
     for name in os.listdir(out):
@@ -124,13 +133,12 @@ def test_audit_on_ray_gives_the_same_verdicts(dataset, tmp_path):
     assert verdicts == {"ep0_true": "agree", "ep1_true": "agree", "ep0_moved": "dataset suspect", "ep1_moved": "dataset suspect"}
 
 
-def test_audit_reuses_calibrate_all_results(dataset, tmp_path):
-    cfg = CalibrationConfig()
-    calibrate_all(str(dataset), str(tmp_path / "cal"), cfg, progress=False)
-    first = _poses(tmp_path / "cal")
-    r = audit(str(dataset), str(tmp_path / "audit"), cfg, results=str(tmp_path / "cal"), progress=False)
+def test_audit_reuses_calibrate_all_results(dataset, calibrated, tmp_path):
+    first = _poses(calibrated)
+    assert len(first) == 4
+    r = audit(str(dataset), str(tmp_path / "audit"), CalibrationConfig(), results=str(calibrated), progress=False)
     assert r["counts"]["agree"] == 2 and r["counts"]["dataset suspect"] == 2
-    assert _poses(tmp_path / "cal") == first  # read, not rewritten
+    assert _poses(calibrated) == first  # read, not rewritten
 
 
 def test_audit_needs_dataset_extrinsics(tmp_path, dataset):
@@ -161,10 +169,10 @@ def test_droid_convention_is_the_camera_pose_in_the_base_frame():
         droid_to_T_cam_base([0, 0, 0, 0, 0])
 
 
-def test_export_json_csv_and_droid(dataset, tmp_path):
-    cal = tmp_path / "cal"
-    calibrate_all(str(dataset), str(cal), CalibrationConfig(bootstrap=5), progress=False)
+def test_export_json_csv_and_droid(calibrated, tmp_path):
+    cal = calibrated
     poses = {k: np.asarray(v) for k, v in _poses(cal).items()}
+    assert len(poses) == 4
     export_results(str(cal), "json", str(tmp_path / "x.json"))
     with open(tmp_path / "x.json") as f:
         eps = json.load(f)["episodes"]
