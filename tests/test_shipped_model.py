@@ -138,6 +138,55 @@ def test_a_small_robot_is_detected_again_on_a_crop_and_mapped_back(tmp_path, pan
     np.testing.assert_array_equal(full.uv, detect(model, images).uv)
 
 
+def test_a_tracked_small_robot_is_detected_in_one_pass_and_lost_tracks_fall_back(tmp_path, panda):
+    """A `RobotTrack` carries the small robot's box from one batch to the next: the next batch is
+    detected on the crop around it alone, as close to the truth as with both passes. Where the
+    robot is no longer in that crop (moved across the image) or no longer small (a full view),
+    the frames get both passes, with the same result as without a track."""
+    import cv2
+    import numpy as np
+
+    from ctrnetx.geometry.intrinsics import rescale_pixels
+    from ctrnetx.pipeline.detect import RobotTrack, ZoomConfig, detect_zoomed
+
+    ep_dir, ep, model, ref, images = _full_view_episode(tmp_path, panda)
+
+    def shrunk(offset):
+        out = []
+        for im in images:
+            canvas = np.full_like(im, 120)
+            canvas[offset[1] : offset[1] + 96, offset[0] : offset[0] + 128] = cv2.resize(im, (128, 96), interpolation=cv2.INTER_AREA)
+            out.append(canvas)
+        return out, rescale_pixels(ref, 0.4, 0.4) + np.array(offset)
+
+    def median_error(det, truth):
+        ok = det.confidence >= 0.1
+        return float(np.median(np.linalg.norm(det.uv - truth, axis=-1)[ok]))
+
+    zoom = ZoomConfig()
+    left, ref_left = shrunk((30, 40))
+    track = RobotTrack()
+    first = detect_zoomed(model, left, zoom=zoom, track=track)  # no box yet: both passes
+    assert first.zoomed.all() and track.frames_tried == 0 and track.box is not None
+    u0, v0, u1, v1 = track.box
+    assert 20 <= u0 < u1 <= 168 and 30 <= v0 < v1 <= 146, track.box  # around the robot's 128x96 px at (30, 40)
+    tracked = detect_zoomed(model, left, zoom=zoom, track=track)
+    assert track.frames_tried == len(left) and track.frames_tracked == len(left)
+    assert tracked.zoomed.all()
+    both = detect_zoomed(model, left, zoom=zoom)
+    assert median_error(tracked, ref_left) < 8.0 and median_error(tracked, ref_left) < median_error(both, ref_left) + 2.0
+    # the robot now on the right: the track's crop (left) misses it
+    right, _ = shrunk((170, 120))
+    moved = detect_zoomed(model, right, zoom=zoom, track=track)
+    assert track.frames_tried == 2 * len(left) and track.frames_tracked == len(left)
+    np.testing.assert_array_equal(moved.uv, detect_zoomed(model, right, zoom=zoom).uv)
+    assert track.box is not None and track.box[0] > 150  # follows the robot to the right
+    # a full view after a small one: both passes (here: none needed), as without a track
+    whole = detect_zoomed(model, images, zoom=zoom, track=track)
+    assert track.frames_tracked == len(left) and not whole.zoomed.any() and track.box is None
+    np.testing.assert_array_equal(whole.uv, detect_zoomed(model, images, zoom=zoom).uv)
+
+
 def test_a_robot_too_small_for_the_first_pass_is_found_by_a_search(tmp_path, panda):
     """A full view at its own resolution in the middle of a frame 5 times its size: the first
     pass finds no keypoint, `search_window` finds the robot on tiles, and `detect_in_window` puts

@@ -124,6 +124,8 @@ def _audit_episode(task, cfg, audit_cfg, model_path, results, key, out) -> dict:
         imgs = [read_image(episode.image_path(i)) for i in frames]
         full = resolve_config(cfg, model)
         zoom = zoom_config(full)
+        # both passes per frame: the sampled frames are too far apart for a `RobotTrack`, so a
+        # far robot's masks can differ slightly from those calibrate's tracked detection gave
         det = detect_zoomed(model, imgs, full.decoder, full.detect_input_scale, zoom)
         if res.get("search_window") and zoom is not None:  # calibrate found the robot by a search
             missing = [int(j) for j in np.nonzero(robot_missing(det, zoom))[0]]

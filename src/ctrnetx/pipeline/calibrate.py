@@ -24,7 +24,7 @@ from ctrnetx.geometry.intrinsics import in_image, project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model
-from ctrnetx.pipeline.detect import Detections, SearchConfig, ZoomConfig, detect_in_window, detect_zoomed, robot_missing, search_window
+from ctrnetx.pipeline.detect import Detections, RobotTrack, SearchConfig, ZoomConfig, detect_in_window, detect_zoomed, robot_missing, search_window
 from ctrnetx.pipeline.visibility import VisibilityDecision, decide, parse_source
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
@@ -45,6 +45,10 @@ class CalibrationConfig:
     # (`detect.ZoomConfig`; the network was trained on robots spanning about 35-90 % of it); 0:
     # one pass. On far-camera episodes it brought the detections from 9.8 to 3.6 px (README)
     detect_zoom_below: float = 0.4
+    # ... and detect each batch of frames straight on the crop around the robot of the batch
+    # before (a fixed camera's frames in time order, `detect.RobotTrack`): one network pass per
+    # frame instead of two; frames whose crop does not hold the robot get both passes
+    detect_track: bool = True
     # where the first pass finds the robot (`ZoomConfig.min_keypoints`) in fewer than this share of
     # the frames, search for it on tiles `detect_search_zoom` times closer (`SearchConfig`) and
     # detect those frames again on the window it is found in; 0: no search (nor with one pass)
@@ -198,6 +202,7 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
     intr = episode.intrinsics
     parts = []
     n = len(episode)
+    track = RobotTrack() if cfg.detect_track else None
     for start in range(0, n, cfg.batch_size):
         imgs = []
         for i in range(start, min(n, start + cfg.batch_size)):
@@ -208,7 +213,7 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
                     f"{intr.width}x{intr.height}; fix camera.json or the images"
                 )
             imgs.append(img)
-        d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom_config(cfg))
+        d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom_config(cfg), track)
         if part_classifier is not None:
             prob = part_classifier.predict(imgs)
             names = part_classifier.cfg.part_names

@@ -102,6 +102,10 @@ class ZoomConfig:
     border: float = 0.02  # share of the image's width / height
     min_keypoints: int = 4
     min_confidence: float = 0.1  # the pipeline's default `CalibrationConfig.confidence_threshold`
+    # a frame detected on a `RobotTrack`'s crop keeps that result only with at least this share of
+    # the keypoints (at `min_confidence`) of the frame the track came from: fewer, and part of the
+    # robot may have moved out of the crop
+    track_min_share: float = 0.8
 
 
 def robot_box(mask_prob: np.ndarray, width: int, height: int, min_pixels: int = 4) -> tuple[float, float, float, float] | None:
@@ -145,16 +149,75 @@ def window_around(box: tuple[float, float, float, float], width: int, height: in
     return x0, y0, cw, ch
 
 
+@dataclass
+class RobotTrack:
+    """Where a small robot was in the last frame of one fixed camera's frames, for detecting the
+    next frames (in time order) straight on a crop around it: one network pass per frame instead
+    of two (`detect_zoomed`).
+
+    `box (u0, v0, u1, v1)` px in the full image: the robot's box in the last frame's crop result
+    (from the crop's mask, mapped back), or None when the last frame was not detected on a crop
+    (no robot found, or not a small one); `keypoints`: that frame's keypoints at the zoom's
+    `min_confidence`. `frames_tried` / `frames_tracked`: how many frames were
+    detected on the crop the track gave / were kept from that one pass."""
+
+    box: tuple[float, float, float, float] | None = None
+    keypoints: int = 0
+    frames_tried: int = 0
+    frames_tracked: int = 0
+
+
 @torch.no_grad()
-def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0, zoom: ZoomConfig | None = None) -> Detections:
+def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0, zoom: ZoomConfig | None = None, track: RobotTrack | None = None) -> Detections:
     """`detect`, then, for frames where the robot is small (`ZoomConfig`), a second pass on a crop
-    around it whose keypoints, confidences, part probabilities and mask replace the first's."""
-    first = detect(model, images, decoder, input_scale)
-    first.zoomed = np.zeros(len(images), bool)
+    around it whose keypoints, confidences, part probabilities and mask replace the first's.
+
+    With a `track` holding the robot's box from the frames before these, every frame is first
+    detected on the crop that box gives (`zoom_window`), and that single pass is kept for the
+    frames whose crop holds the robot (`ZoomConfig.min_keypoints` keypoints and
+    `track_min_share` of the track's, its mask's box clear of the crop's edges and still small in
+    the image); the others get both passes as without a track. The track is updated from the last frame."""
     if zoom is None:
+        first = detect(model, images, decoder, input_scale)
+        first.zoomed = np.zeros(len(images), bool)
         return first
     h, w = images[0].shape[:2]
     size = network_input_size(model, w, h, input_scale)
+    boxes: list[tuple[float, float, float, float] | None] = [None] * len(images)
+    window = zoom_window(track.box, w, h, zoom) if track is not None and track.box is not None else None
+    if window is None:
+        det = _two_passes(model, images, decoder, input_scale, zoom, size, boxes)
+    else:
+        crop = _detect_crops(model, images, [window] * len(images), size, decoder)
+        need = max(zoom.min_keypoints, int(np.ceil(zoom.track_min_share * track.keypoints)))
+        for j in range(len(images)):
+            boxes[j] = _robot_in_crop(crop, j, window, w, h, zoom, need)
+        rest = [i for i, b in enumerate(boxes) if b is None]
+        track.frames_tried += len(images)
+        track.frames_tracked += len(images) - len(rest)
+        det = _empty(len(images), crop, w, h)
+        for i, b in enumerate(boxes):
+            if b is not None:
+                _paste(det, i, crop, i, window, size, w, h)
+        if rest:
+            rest_boxes: list = [None] * len(rest)
+            again = _two_passes(model, [images[i] for i in rest], decoder, input_scale, zoom, size, rest_boxes)
+            for j, i in enumerate(rest):
+                _take(det, i, again, j)
+                boxes[i] = rest_boxes[j]
+    if track is not None:
+        track.box = boxes[-1]
+        track.keypoints = int((det.confidence[-1] >= zoom.min_confidence).sum())
+    return det
+
+
+def _two_passes(model: KeypointNet, images: list[np.ndarray], decoder: str, input_scale: float, zoom: ZoomConfig, size: tuple[int, int], boxes: list) -> Detections:
+    """The first pass on the full images, and the second on a crop for the frames with a small
+    robot; `boxes[i]` (in place) is set to the robot's box in frame `i`'s crop result, mapped to
+    the full image, for the frames the second pass was kept for."""
+    h, w = images[0].shape[:2]
+    first = detect(model, images, decoder, input_scale)
+    first.zoomed = np.zeros(len(images), bool)
     missing = robot_missing(first, zoom)
     todo = []
     for i, m in enumerate(first.mask_prob):
@@ -171,7 +234,46 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
     for j, (i, win) in enumerate(todo):
         if (second.confidence[j] >= zoom.min_confidence).sum() >= zoom.min_keypoints:
             _paste(det, i, second, j, win, size, w, h)
+            boxes[i] = _crop_box(second.mask_prob[j], win, zoom.min_mask_pixels)
     return det
+
+
+def _crop_box(mask_prob: np.ndarray, window: tuple[int, int, int, int], min_pixels: int) -> tuple[float, float, float, float] | None:
+    """The robot's box (`robot_box`) in a crop's mask `(h, w)`, in full-image px."""
+    x0, y0, cw, ch = window
+    b = robot_box(mask_prob, cw, ch, min_pixels)
+    return None if b is None else (b[0] + x0, b[1] + y0, b[2] + x0, b[3] + y0)
+
+
+def _robot_in_crop(crop: Detections, j: int, window: tuple[int, int, int, int], w: int, h: int, zoom: ZoomConfig, min_keypoints: int) -> tuple[float, float, float, float] | None:
+    """The robot's box in full-image px (images `w` x `h`) when result `j` of `_detect_crops` on
+    `window` holds the robot: `min_keypoints` keypoints at `zoom.min_confidence`, a mask box
+    at least `zoom.border` of the crop from its edges (not cut off by the crop), and a box that
+    still asks for a second pass (`zoom_window`); else None."""
+    if (crop.confidence[j] >= zoom.min_confidence).sum() < min_keypoints:
+        return None
+    x0, y0, cw, ch = window
+    b = robot_box(crop.mask_prob[j], cw, ch, zoom.min_mask_pixels)
+    if b is None:
+        return None
+    bx, by = zoom.border * cw, zoom.border * ch
+    if b[0] <= bx or b[1] <= by or b[2] >= cw - bx or b[3] >= ch - by:
+        return None
+    box = (b[0] + x0, b[1] + y0, b[2] + x0, b[3] + y0)
+    return box if zoom_window(box, w, h, zoom) is not None else None
+
+
+def _empty(n: int, like: Detections, w: int, h: int) -> Detections:
+    """Detections of `n` frames of `w` x `h` images, all zero, shaped like `like`'s frames."""
+    return Detections(np.zeros((n,) + like.uv.shape[1:]), np.zeros((n,) + like.confidence.shape[1:], like.confidence.dtype), np.zeros((n,) + like.part_prob.shape[1:], like.part_prob.dtype),
+                      np.zeros((n,) + like.mask_prob.shape[1:], np.float32), np.zeros(n, bool), None, np.tile(np.array([0, 0, w, h]), (n, 1)))
+
+
+def _take(det: Detections, i: int, other: Detections, j: int) -> None:
+    """Frame `i` of `det` (in place) becomes frame `j` of `other`."""
+    det.uv[i], det.confidence[i], det.part_prob[i], det.mask_prob[i] = other.uv[j], other.confidence[j], other.part_prob[j], other.mask_prob[j]
+    det.zoomed[i] = other.zoomed[j]
+    det.windows[i] = other.windows[j]
 
 
 def _copy(det: Detections) -> Detections:
