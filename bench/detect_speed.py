@@ -6,8 +6,9 @@ DIR: a folder of episodes (`DIR/episodes/*/images/*`) or one episode (`DIR/image
 folder, frames per second of `detect` (one pass), of `detect_zoomed` (the second pass,
 `ZoomConfig()`) and of `detect_zoomed` with a `RobotTrack` per episode (the pipeline's default:
 each batch detected straight on the crop around the robot of the batch before), on the first
-`--frames` images in time order, in batches of `--batch` within an episode, 2 threads, after one
-warm-up batch; and how many frames were detected on a crop, and how many of those in one pass.
+`--frames` images in time order, in batches of `--batch` within an episode (with a track: the
+first frame alone, `frame_batches`, as the pipeline does), 2 threads, after one warm-up batch;
+and how many frames were detected on a crop, and how many of those in one pass.
 """
 
 import argparse
@@ -19,7 +20,7 @@ import torch
 
 from ctrnetx.data.io import read_image
 from ctrnetx.models.store import load_model
-from ctrnetx.pipeline.detect import RobotTrack, ZoomConfig, detect, detect_zoomed
+from ctrnetx.pipeline.detect import RobotTrack, ZoomConfig, detect, detect_zoomed, frame_batches
 
 
 def _episodes(folder: str, limit: int) -> list[list]:
@@ -57,8 +58,9 @@ def main() -> None:
             t0 = time.perf_counter()
             for images in episodes:
                 track = RobotTrack() if how == "track" else None
-                for s in range(0, len(images), args.batch):
-                    d = detect(model, images[s : s + args.batch]) if zoom is None else detect_zoomed(model, images[s : s + args.batch], zoom=zoom, track=track)
+                for frames in frame_batches(len(images), args.batch, track is not None):
+                    batch = images[frames.start : frames.stop]
+                    d = detect(model, batch) if zoom is None else detect_zoomed(model, batch, zoom=zoom, track=track)
                     if zoom is not None:
                         on_crop[how == "track"] += int(d.zoomed.sum())
                 if track is not None:

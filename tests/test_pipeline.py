@@ -263,6 +263,23 @@ def test_search_tiles_cover_the_image_and_a_window_never_zooms_out_or_leaves_it(
     assert (cw, ch) == (107, 80) and x0 + cw == 320 and y0 + ch == 240  # 3x closer at most, inside the image
 
 
+def test_frame_batches_cover_every_frame_once_in_order_and_a_track_starts_alone():
+    """`frame_batches` splits an episode into batches of the given size, in time order, each frame
+    once; with a track the first frame comes alone (so the track has a box from the second frame
+    on)."""
+    from ctrnetx.pipeline.detect import frame_batches
+
+    for n in (0, 1, 2, 8, 9, 17, 40):
+        for tracked in (False, True):
+            batches = frame_batches(n, 8, tracked)
+            assert [i for b in batches for i in b] == list(range(n))
+            assert all(1 <= len(b) <= 8 for b in batches)
+            if tracked and n > 1:
+                assert len(batches[0]) == 1 and len(batches[1]) == min(8, n - 1)
+            elif n:
+                assert len(batches[0]) == min(8, n)
+
+
 def test_an_outline_fit_the_keypoints_contradict_is_dropped_and_called_doubtful(episode_dir, panda, monkeypatch):
     """The episode alignment's pose is reported only while it explains about as many of the
     keypoints the keypoint estimate rests on as that estimate (`outline_max_agreement_loss`); a

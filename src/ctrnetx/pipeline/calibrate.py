@@ -24,7 +24,7 @@ from ctrnetx.geometry.intrinsics import in_image, project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
 from ctrnetx.models.store import load_model
-from ctrnetx.pipeline.detect import Detections, RobotTrack, SearchConfig, ZoomConfig, detect_in_window, detect_zoomed, robot_missing, search_window
+from ctrnetx.pipeline.detect import Detections, RobotTrack, SearchConfig, ZoomConfig, detect_in_window, detect_zoomed, frame_batches, robot_missing, search_window
 from ctrnetx.pipeline.visibility import VisibilityDecision, decide, parse_source
 from ctrnetx.robot.model import Robot
 from ctrnetx.robot.spec import load_robot
@@ -46,8 +46,9 @@ class CalibrationConfig:
     # one pass. On far-camera episodes it brought the detections from 9.8 to 3.6 px (README)
     detect_zoom_below: float = 0.4
     # ... and detect each batch of frames straight on the crop around the robot of the batch
-    # before (a fixed camera's frames in time order, `detect.RobotTrack`): one network pass per
-    # frame instead of two; frames whose crop does not hold the robot get both passes
+    # before (a fixed camera's frames in time order, `detect.RobotTrack`; the first frame alone,
+    # `detect.frame_batches`): one network pass per frame instead of two; frames whose crop does
+    # not hold the robot get both passes
     detect_track: bool = True
     # where the first pass finds the robot (`ZoomConfig.min_keypoints`) in fewer than this share of
     # the frames, search for it on tiles `detect_search_zoom` times closer (`SearchConfig`) and
@@ -203,9 +204,9 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
     parts = []
     n = len(episode)
     track = RobotTrack() if cfg.detect_track else None
-    for start in range(0, n, cfg.batch_size):
+    for frames in frame_batches(n, cfg.batch_size, track is not None):
         imgs = []
-        for i in range(start, min(n, start + cfg.batch_size)):
+        for i in frames:
             img = read_image(episode.image_path(i))
             if img.shape[1] != intr.width or img.shape[0] != intr.height:
                 raise InputError(

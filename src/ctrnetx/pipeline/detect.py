@@ -167,6 +167,15 @@ class RobotTrack:
     frames_tracked: int = 0
 
 
+def frame_batches(n: int, batch_size: int, tracked: bool) -> list[range]:
+    """The batches, in time order, in which `n` frames of one camera are detected: `batch_size`
+    frames each, except that with a `RobotTrack` (`tracked`) the first frame comes alone, so that
+    from the second frame on a small robot is detected in one pass (the first batch would
+    otherwise need both passes for all its frames)."""
+    starts = ([0] + list(range(1, n, batch_size))) if tracked and n > 1 else list(range(0, n, batch_size))
+    return [range(a, min(n, b)) for a, b in zip(starts, starts[1:] + [n])]
+
+
 @torch.no_grad()
 def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0, zoom: ZoomConfig | None = None, track: RobotTrack | None = None) -> Detections:
     """`detect`, then, for frames where the robot is small (`ZoomConfig`), a second pass on a crop
