@@ -203,7 +203,7 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
     intr = episode.intrinsics
     parts = []
     n = len(episode)
-    track = RobotTrack() if cfg.detect_track else None
+    track = RobotTrack() if cfg.detect_track and zoom_config(cfg) is not None else None  # no second pass, nothing to track
     for frames in frame_batches(n, cfg.batch_size, track is not None):
         imgs = []
         for i in frames:
