@@ -261,14 +261,13 @@ def _robot_in_crop(crop: Detections, j: int, window: tuple[int, int, int, int], 
     still asks for a second pass (`zoom_window`); else None."""
     if (crop.confidence[j] >= zoom.min_confidence).sum() < min_keypoints:
         return None
+    box = _crop_box(crop.mask_prob[j], window, zoom.min_mask_pixels)
+    if box is None:
+        return None
     x0, y0, cw, ch = window
-    b = robot_box(crop.mask_prob[j], cw, ch, zoom.min_mask_pixels)
-    if b is None:
-        return None
     bx, by = zoom.border * cw, zoom.border * ch
-    if b[0] <= bx or b[1] <= by or b[2] >= cw - bx or b[3] >= ch - by:
+    if box[0] - x0 <= bx or box[1] - y0 <= by or box[2] - x0 >= cw - bx or box[3] - y0 >= ch - by:
         return None
-    box = (b[0] + x0, b[1] + y0, b[2] + x0, b[3] + y0)
     return box if zoom_window(box, w, h, zoom) is not None else None
 
 
