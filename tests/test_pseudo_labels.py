@@ -64,6 +64,28 @@ def test_labels_keep_inliers_fill_in_missed_keypoints_and_teach_no_peak_outside(
     assert lab.in_frame[inside].all()
 
 
+def test_keypoints_the_teacher_missed_are_labelled_where_the_rendered_robot_shows_them(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, T, kp3d = _true_detections(ep, panda, np.random.default_rng(2), keypoint_set="ctrnetx")
+    with open(os.path.join(ep.root, "ground_truth.json")) as f:
+        frames = json.load(f)["frames"]
+    shown = np.array([np.array(fr["keypoints"]["ctrnetx"]["in_frame"]) & ~np.array(fr["keypoints"]["ctrnetx"]["occluded"]) for fr in frames])
+    missed = np.zeros(shown.shape, dtype=bool)
+    missed[:, 1::3] = True
+    det.uv[missed] += 60.0  # the teacher is far off on every third keypoint
+    cfg = PseudoLabelConfig(episodes=[], out="unused", outline=False)
+    plain, _ = label_episode(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    assert (plain.weight[missed & shown] == 0).all()  # by default a missed keypoint gets no label
+    lab, rec = label_episode(ep, panda, "ctrnetx", list(panda.part_names), det, dataclasses.replace(cfg, render_weight=0.5))
+    rendered = lab.weight == 0.5
+    assert rec["rendered"] == int(rendered.sum()) and not (rendered & ~missed).any()  # only keypoints the teacher missed
+    uv_true, _ = project_with_depth(T, ep.intrinsics.K, kp3d)
+    assert np.linalg.norm(lab.uv[rendered] - uv_true[rendered], axis=-1).max() < 3.0  # ... at their projection
+    # the render at the episode pose agrees with the generator's own visibility test on most of them
+    assert (rendered[missed] == shown[missed]).mean() > 0.75 and rendered.sum() >= 0.7 * (missed & shown).sum()
+    assert np.array_equal(lab.weight[~missed], plain.weight[~missed])
+
+
 def test_a_keypoint_projected_outside_the_image_gets_no_peak(episode_dir, panda):
     ep = load_episode(episode_dir, panda.joint_names)
     det, T, kp3d = _true_detections(ep, panda, np.random.default_rng(1))

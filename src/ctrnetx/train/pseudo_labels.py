@@ -12,6 +12,11 @@ with a single `T_cam_base`. Each round:
      validation episodes, 3.0 px median error against 5.2 px for the detections themselves);
      `label_at="detection"` keeps the detection instead; with `refine_rounds`, the pose is first
      refined against the teacher's masks (render and compare), which measured no better;
+   - *rendered* (`render_weight`): a keypoint the teacher did not find near its projection, but
+     that the robot rendered at the episode pose shows (its own link's surface at its pixel and
+     depth), gets its projection as the target. This is where the teacher's bias is: on panda_1
+     (v11's batch pose) such labels lie 1.8 px (median) from the reference projections while the
+     detections of the same keypoints lie 10.9 px from them, 75.6 px in the close-ups;
    - *filled in* (`fill_weight`, off by default: worse on validation episodes): a keypoint the
      teacher did not find, whose projection lands in the frame and inside the teacher's robot
      mask, gets its projection as the target;
@@ -83,6 +88,8 @@ class PseudoLabelConfig:
     weight_decay: float = 1e-4
     label_radius: float = 0.02  # a detection is a label when within this fraction of the image diagonal of its projection
     label_at: str = "projection"  # where such a label sits: "projection" (at the episode's pose: the pose averages the detections' noise) or "detection"
+    render_weight: float = 0.0  # weight of labels at the projection of keypoints the robot rendered at the episode pose shows, where the teacher missed them; 0 = none
+    render_depth_tolerance_m: float = 0.02  # ... a keypoint shows when its link covers a pixel within 2 px of it at a depth this close to its own
     fill_weight: float = 0.0  # weight of labels at the projection of keypoints the teacher missed; 0 = none (0.3 was worse on validation episodes)
     out_of_frame_weight: float = 1.0  # weight of "no peak" for keypoints projected outside the image
     out_of_frame_margin: float = 0.03  # ... by more than this fraction of the diagonal
@@ -164,16 +171,48 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     mu = np.clip(at_mask[..., 0], 0, w - 1).astype(int)
     mv = np.clip(at_mask[..., 1], 0, h - 1).astype(int)
     frame = np.broadcast_to(np.arange(len(ep))[:, None], mu.shape)
-    filled = ~detected & inside & (grown[frame, mv, mu] > 0) if cfg.fill_weight > 0 else np.zeros_like(detected)
+    rendered = ~detected & inside & rendered_visibility(robot, keypoint_set, ep, T_label, proj, z, cfg.render_depth_tolerance_m) if cfg.render_weight > 0 else np.zeros_like(detected)
+    filled = ~detected & ~rendered & inside & (grown[frame, mv, mu] > 0) if cfg.fill_weight > 0 else np.zeros_like(detected)
     out = ~detected & far_out & (cfg.out_of_frame_weight > 0)
     proj_safe = np.nan_to_num(proj, nan=-1e4, posinf=-1e4, neginf=-1e4)
     uv = np.where(detected[..., None], det.uv, proj_safe) if cfg.label_at == "detection" else proj_safe
-    weight = np.where(detected, 1.0, np.where(filled, cfg.fill_weight, np.where(out, cfg.out_of_frame_weight, 0.0))).astype(np.float32)
+    weight = np.where(detected, 1.0, np.where(rendered, cfg.render_weight, np.where(filled, cfg.fill_weight, np.where(out, cfg.out_of_frame_weight, 0.0)))).astype(np.float32)
     if detected.sum() < cfg.min_labels_per_frame * len(ep):
         return None, {**record, "detected": int(detected.sum()), "skipped": "too few detections agree with the pose"}
-    counts = {"detected": int(detected.sum()), "filled": int(filled.sum()), "out_of_frame": int(out.sum()), "none": int((weight == 0).sum())}
+    counts = {"detected": int(detected.sum()), "rendered": int(rendered.sum()), "filled": int(filled.sum()), "out_of_frame": int(out.sum()), "none": int((weight == 0).sum())}
     labels = EpisodeLabels(uv.astype(np.float32), weight, ~out, det.mask_prob.astype(np.float32), det.part_prob.astype(np.float32), counts)
     return labels, {**record, **counts}
+
+
+def rendered_visibility(robot: Robot, keypoint_set: str, ep: Episode, T_cam_base: np.ndarray, proj: np.ndarray, z: np.ndarray, depth_tolerance_m: float, window_px: int = 2) -> np.ndarray:
+    """`(T, K)` bool: keypoint k of frame t shows in the robot rendered at `T_cam_base` (4, 4) with
+    the frame's joints: a pixel of its own link within `window_px` of its projection `proj (T, K,
+    2)` px has a rendered depth within `depth_tolerance_m` of the keypoint's `z (T, K)` m. One render
+    per distinct joint configuration. All False when the robot has no URDF file to render."""
+    from ctrnetx.render.synthetic import RenderSettings, SyntheticRenderer
+
+    shows = np.zeros(z.shape, dtype=bool)
+    if robot.urdf.source_path is None:
+        return shows
+    link = np.array([robot.link_index(name) for name in robot.keypoint_set(keypoint_set).links])
+    intr = ep.intrinsics
+    renderer = SyntheticRenderer(robot, robot.urdf.source_path, RenderSettings(max_faces_per_mesh=2000), num_props=0)
+    views: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+    try:
+        for t in range(len(ep)):
+            key = np.asarray(ep.joints[t], dtype=np.float64).tobytes()
+            if key not in views:
+                renderer.set_joints(ep.joints[t])
+                view = renderer.render(intr, T_cam_base, rgb=False)
+                views[key] = (view.seg, view.depth)
+            seg, depth = views[key]
+            for k in np.nonzero(in_image(proj[t], intr.width, intr.height, z[t]))[0]:
+                u, v = int(round(proj[t, k, 0])), int(round(proj[t, k, 1]))
+                win = (slice(max(0, v - window_px), v + window_px + 1), slice(max(0, u - window_px), u + window_px + 1))
+                shows[t, k] = bool(np.any((seg[win] == link[k]) & (np.abs(depth[win] - z[t, k]) < depth_tolerance_m)))
+    finally:
+        renderer.close()
+    return shows
 
 
 def grow_masks(masks: np.ndarray, size: int = 5) -> np.ndarray:
