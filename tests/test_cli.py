@@ -272,3 +272,23 @@ def test_adapt_without_pseudo_labels_goes_on_with_the_starting_model(good_episod
     assert "adaptation skipped, calibrating with the starting model: no episode gave pseudo-labels" in capsys.readouterr().out
     with pytest.raises(InputError, match="episode folder not found"):
         _adapt_to_episode(tmp_path / "nothing", tmp_path / "adapt2", None)
+
+
+def test_an_adapted_calibration_reports_at_least_the_starting_models_uncertainty(good_episode, capsys):
+    from pathlib import Path
+
+    from ctrnetx.cli import _with_starting_sigma
+    from ctrnetx.data.episode import load_episode
+    from ctrnetx.models.store import load_model
+    from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate
+    from ctrnetx.robot.spec import load_robot
+
+    cfg = CalibrationConfig(mode="single", outline=False, bootstrap=20)
+    floored = _with_starting_sigma(Path(good_episode), None, cfg)
+    robot = load_robot("panda")
+    start = calibrate(load_episode(good_episode, robot.joint_names), robot, load_model(None), CalibrationConfig(outline=False, bootstrap=20), progress=False)
+    unc = start.summary["uncertainty"]
+    assert floored.sigma_floor_translation_m == unc["sigma_translation_m"] > 0  # the starting model's batch 1-sigma
+    assert floored.sigma_floor_rotation_deg == unc["sigma_rotation_deg"] > 0
+    assert floored.mode == "single" and cfg.sigma_floor_translation_m == 0.0  # the rest as given
+    assert "the floor of the adapted one's" in capsys.readouterr().out

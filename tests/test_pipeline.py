@@ -217,6 +217,22 @@ def test_verdict_separates_consistent_from_self_contradicting_evidence(episode_d
     assert cal.summary["verdict"]["reasons"]
 
 
+def test_a_sigma_floor_raises_the_reported_uncertainty_and_the_verdict_follows(episode_dir, panda):
+    """`calibrate --adapt` floors the adapted model's 1-sigma at the starting model's: keypoints
+    that agree perfectly with the pose they were learnt from must not report it as precise."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, _ = _oracle(ep, load_ground_truth(episode_dir), panda, 0.3, 0.0)
+    plain = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30, outline=False))
+    floored = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=30, outline=False, sigma_floor_translation_m=0.03, sigma_floor_rotation_deg=0.5))
+    u0, u1 = plain.summary["uncertainty"], floored.summary["uncertainty"]
+    assert u0["sigma_translation_m"] < 0.02 and "sigma_source" not in u0 and plain.summary["verdict"]["label"] == "good"
+    assert u1["sigma_translation_m"] == 0.03 and u1["sigma_source"] == "floor"
+    assert u1["sigma_rotation_deg"] == max(0.5, u0["sigma_rotation_deg"])
+    assert u1["evidence_sigma_translation_m"] == u0["sigma_translation_m"]  # what the evidence said stays beside it
+    assert floored.summary["verdict"]["label"] == "usable"  # 30 mm: above good (20 mm), below doubtful (50 mm)
+    assert np.allclose(floored.T_cam_base, plain.T_cam_base)  # the pose itself does not move
+
+
 def test_zoom_window_frames_a_small_robot_and_leaves_cut_off_or_large_ones():
     """`robot_box` reads the mask at heatmap resolution into image pixels; `zoom_window` crops a
     small, whole robot at the image's aspect ratio with the box at `target` of the crop, inside

@@ -100,7 +100,7 @@ def calibrate_cmd(
     outline_starts: bool = typer.Option(True, help="batch: try copies of the keypoint estimate scaled in depth and turned across the view as starts for the outline alignment (about 8-20 s of it)."),
     zoom: bool = typer.Option(True, help="Detect again on a crop around a robot that spans less than 40 % of the image (a far camera), so that the network sees it at the size it was trained on; where the first pass finds no robot in most frames, search for it on tiles first."),
     tool_part_check: bool = typer.Option(True, help="single, with the outline: also solve each frame without the keypoints of the part the tool is mounted on (a foreign tool) and keep whichever pose puts more of its outline on image edges."),
-    adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
+    adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, where the detections agree with it or the rendered robot shows a keypoint; synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
@@ -109,7 +109,10 @@ def calibrate_cmd(
     cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline, outline_starts=outline_starts, frame_without_tool_part=tool_part_check, detect_zoom_below=CalibrationConfig.detect_zoom_below if zoom else 0.0)
     model_path = str(model) if model else None
     if adapt:
-        model_path = _adapt_to_episode(episode, out / "adapt", model, adapt_steps) or model_path
+        adapted = _adapt_to_episode(episode, out / "adapt", model, adapt_steps)
+        if adapted:
+            cfg = _with_starting_sigma(episode, model_path, cfg)
+            model_path = adapted
     res = calibrate_episode(str(episode), str(out), model_path, cfg, overlays=overlays, video=video)
     _print_calibration(res)
     if res.get("replaced_earlier_files"):
@@ -128,6 +131,10 @@ def calibrate_cmd(
 # 1/4 in 5 rounds 51.7 (README)
 ADAPT_SOURCE_FRACTION = 0.25
 ADAPT_ROUNDS = 5
+# weight of the labels taken from the robot rendered at the episode pose where the detector missed
+# a keypoint (`PseudoLabelConfig.render_weight`); panda_1 (development): single-frame AUC 65.7
+# without them, 76.2 with them, its close-ups 0 -> 50.9 (README)
+ADAPT_RENDER_WEIGHT = 1.0
 
 
 def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
@@ -141,12 +148,33 @@ def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int
         raise InputError(f"episode folder not found: {episode}")
     try:
         r = selftrain_episodes([str(episode)], str(run), str(init) if init else None, source_frames=source_frames, note=typer.echo,
-                               progress=sys.stderr.isatty(), source_fraction=ADAPT_SOURCE_FRACTION, rounds=ADAPT_ROUNDS, steps_per_round=steps)
+                               progress=sys.stderr.isatty(), source_fraction=ADAPT_SOURCE_FRACTION, rounds=ADAPT_ROUNDS, steps_per_round=steps, render_weight=ADAPT_RENDER_WEIGHT)
     except NoPseudoLabelsError as e:
         typer.echo(f"adaptation skipped, calibrating with the starting model: {e}")
         return None
     typer.echo(f"adapted the keypoint model to this episode: {r['model']}")
     return r["model"]
+
+
+def _with_starting_sigma(episode: Path, model_path: str | None, cfg):
+    """`cfg` with its batch 1-sigma floor at the starting model's batch 1-sigma for the episode
+    (`CalibrationConfig.sigma_floor_*`): the adapted model's keypoints agree with the pose they
+    were learnt from by construction, so only the starting model's evidence measures its error."""
+    import dataclasses
+
+    from ctrnetx.data.episode import load_episode, robot_ref_of
+    from ctrnetx.models.store import load_model
+    from ctrnetx.pipeline.calibrate import calibrate
+    from ctrnetx.robot.spec import load_robot
+
+    robot = load_robot(robot_ref_of(str(episode)))
+    ep = load_episode(str(episode), robot.joint_names)
+    cal = calibrate(ep, robot, load_model(model_path, robot.name), dataclasses.replace(cfg, mode="batch"), progress=False)
+    unc = cal.summary.get("uncertainty", {})
+    if cal.T_cam_base is None or "sigma_translation_m" not in unc:
+        return cfg
+    typer.echo(f"the starting model's batch 1-sigma for this episode, the floor of the adapted one's: {1000 * unc['sigma_translation_m']:.1f} mm / {unc['sigma_rotation_deg']:.2f} deg")
+    return dataclasses.replace(cfg, sigma_floor_translation_m=unc["sigma_translation_m"], sigma_floor_rotation_deg=unc["sigma_rotation_deg"])
 
 
 def _print_calibration(res: dict) -> None:
@@ -194,7 +222,7 @@ def _print_calibration(res: dict) -> None:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")
     if "sigma_translation_m" in unc:
-        source = "outline fit, frame and link bootstraps" if unc.get("sigma_source") == "outline" else "frame and keypoint bootstraps, keypoint shrink"
+        source = {"outline": "outline fit, frame and link bootstraps", "floor": "the starting model's, which the adapted model learnt from"}.get(unc.get("sigma_source"), "frame and keypoint bootstraps, keypoint shrink")
         typer.echo(f"uncertainty (1 sigma): translation {unc['sigma_translation_m'] * 1000:.1f} mm, rotation {unc['sigma_rotation_deg']:.2f} deg "
                    f"({source}; keypoint pixel noise alone: {unc['std_translation_m'] * 1000:.1f} mm)")
     if "verdict" in res:
@@ -340,6 +368,7 @@ def selftrain_cmd(
     source_frames: int = typer.Option(1500, min=1, help="labels, without --source: how many synthetic frames to render into OUT/source."),
     max_episode_error: float = typer.Option(0.02, help="labels: episodes whose median reprojection error is above this fraction of the image diagonal give no labels."),
     max_outline_episode_error: float = typer.Option(0.04, help="labels: the same limit for episodes whose pose was refined on the robot's outline (the labels then rest on the outline; the keypoints' error is mostly the bias being removed)."),
+    render_weight: float = typer.Option(0.0, min=0.0, help="labels: weight of labels for keypoints the model missed where the robot rendered at the episode's pose shows them; 0 = none."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (default 5e-5, Adam(W))."),
     frames_per_step: int = typer.Option(4, help="silhouette: frames of one episode per step."),
     pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="silhouette: weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only."),
@@ -354,7 +383,7 @@ def selftrain_cmd(
     if method == "labels":
         from ctrnetx.train.pseudo_labels import selftrain_episodes
 
-        overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error}
+        overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error, "render_weight": render_weight}
         if lr is not None:
             overrides["lr"] = lr
         r = selftrain_episodes(episodes, str(out), str(init) if init else None, [str(x) for x in source or []], source_frames, note=typer.echo, progress=sys.stderr.isatty(), **overrides)

@@ -112,6 +112,13 @@ class CalibrationConfig:
     # around them), both candidates are fitted to the frame's outline, and the one with more of
     # its outline on image edges is kept (README, single frames)
     frame_without_tool_part: bool = True
+    # batch mode: the reported 1-sigma is at least this (translation m, rotation deg). `calibrate
+    # --adapt` sets it to the starting model's 1-sigma for the episode: the adapted model learnt its
+    # keypoints from that model's pose, so they agree with it by construction and their spread
+    # cannot measure its error (on panda_1 the adapted keypoints alone reported 1.3 mm against a
+    # 9.9 mm error)
+    sigma_floor_translation_m: float = 0.0
+    sigma_floor_rotation_deg: float = 0.0
 
 
 @dataclass
@@ -368,6 +375,19 @@ def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: in
     return out
 
 
+def apply_sigma_floor(unc: dict, translation_m: float, rotation_deg: float) -> None:
+    """Raise the reported 1-sigma in `unc` (an `uncertainty` dict) to at least the floor, keeping
+    the figures the evidence gave as `evidence_sigma_*`; nothing when both floors are 0."""
+    if translation_m <= 0 and rotation_deg <= 0:
+        return
+    unc["evidence_sigma_translation_m"], unc["evidence_sigma_rotation_deg"] = unc["sigma_translation_m"], unc["sigma_rotation_deg"]
+    unc["sigma_floor_translation_m"], unc["sigma_floor_rotation_deg"] = float(translation_m), float(rotation_deg)
+    if translation_m > unc["sigma_translation_m"] or rotation_deg > unc["sigma_rotation_deg"]:
+        unc["sigma_translation_m"] = float(max(unc["sigma_translation_m"], translation_m))
+        unc["sigma_rotation_deg"] = float(max(unc["sigma_rotation_deg"], rotation_deg))
+        unc["sigma_source"] = "floor"
+
+
 def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     """`{"label": "good" | "usable" | "doubtful", "reasons": [...]}` from a batch summary: the
     reported 1-sigma (translation and rotation) against the thresholds in `cfg`, the share of
@@ -399,6 +419,8 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
         evidence = f"{summary['keypoints_used']} keypoints in {summary['frames_used']} frames"
         if unc.get("sigma_source") == "outline":
             evidence += f" and the robot's outline in {outline['frames']} joint configurations"
+        if unc.get("sigma_source") == "floor":
+            evidence = "the pose the keypoint model was adapted to (its keypoints agree with it by construction)"
         reasons.append(f"1-sigma {1000 * t:.0f} mm / {r:.1f} deg from {evidence}")
     return {"label": label, "reasons": reasons}
 
@@ -560,6 +582,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["frames_used"] = int(used.any(1).sum())
     summary["keypoints_used"] = int(used.sum())
     if cfg.mode == "batch" and T_final is not None:
+        apply_sigma_floor(summary["uncertainty"], cfg.sigma_floor_translation_m, cfg.sigma_floor_rotation_deg)
         summary["verdict"] = verdict(summary, cfg)
     summary["settings"] = asdict(cfg)
     summary["keypoint_set"] = kps.name
