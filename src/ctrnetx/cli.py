@@ -111,7 +111,8 @@ def calibrate_cmd(
     if adapt:
         adapted = _adapt_to_episode(episode, out / "adapt", model, adapt_steps)
         if adapted:
-            cfg = _with_starting_sigma(episode, model_path, cfg)
+            if cfg.mode == "batch":  # single mode reports no episode 1-sigma
+                cfg = _with_starting_sigma(episode, model_path, cfg)
             model_path = adapted
     res = calibrate_episode(str(episode), str(out), model_path, cfg, overlays=overlays, video=video)
     _print_calibration(res)
