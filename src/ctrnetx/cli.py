@@ -134,7 +134,7 @@ ADAPT_SOURCE_FRACTION = 0.25
 ADAPT_ROUNDS = 5
 # weight of the labels taken from the robot rendered at the episode pose where the detector missed
 # a keypoint (`PseudoLabelConfig.render_weight`); panda_1 (development): single-frame AUC 65.7
-# without them, 76.2 with them, its close-ups 0 -> 50.9 (README)
+# without them, 76.2 with them, its close-ups 0 -> 50.9; held-out syn_shift/2 55.1 -> 55.9 (README)
 ADAPT_RENDER_WEIGHT = 1.0
 
 
