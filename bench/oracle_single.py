@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 
-import cv2
 import numpy as np
 import torch
 
@@ -21,6 +20,7 @@ from ctrnetx.data.episode import load_episode, robot_ref_of
 from ctrnetx.eval.episode_eval import load_ground_truth
 from ctrnetx.eval.metrics import add_error, auc_add
 from ctrnetx.geometry.intrinsics import project_with_depth
+from ctrnetx.geometry.pnp import solve_pnp
 from ctrnetx.robot.spec import load_robot
 
 
@@ -30,17 +30,6 @@ def frame_range(text: str, n: int) -> range:
         return range(n)
     lo, hi = (int(x) if x else None for x in text.split(":"))
     return range(*slice(lo, hi).indices(n))
-
-
-def solve_frame(pts3d: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """`T_cam_base (4, 4)` from `pts3d (N, 3)` m in the base frame and `uv (N, 2)` px, N >= 4:
-    SQPnP, then Levenberg-Marquardt on the reprojection error."""
-    _, r, t = cv2.solvePnP(pts3d, uv, K, None, flags=cv2.SOLVEPNP_SQPNP)
-    r, t = cv2.solvePnPRefineLM(pts3d, uv, K, None, r, t)
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(r)[0]
-    T[:3, 3] = t.ravel()
-    return T
 
 
 def main() -> None:
@@ -76,8 +65,8 @@ def main() -> None:
             if m.sum() < 4:
                 adds.append(np.inf)
                 continue
-            T = solve_frame(pts[f, m], uv[f, m] + rng.normal(0, sigma, (int(m.sum()), 2)), ep.intrinsics.K)
-            adds.append(add_error(T, T_true, dream[f]))
+            result = solve_pnp(pts[f, m], uv[f, m] + rng.normal(0, sigma, (int(m.sum()), 2)), ep.intrinsics.K, ransac=False)  # SQPnP, then Levenberg-Marquardt
+            adds.append(add_error(result.T_cam_obj if result.ok else None, T_true, dream[f]))
         adds = np.asarray(adds)
         print(f"  noise {sigma:4.1f} px: single AUC {100 * auc_add(adds):5.1f}, median ADD {1000 * np.median(adds):7.1f} mm")
 
