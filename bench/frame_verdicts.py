@@ -7,7 +7,7 @@ confidence cue is the model's own).
 DIR holds episodes with `ground_truth.json` (as for `bench/real.py`). Every frame with a pose is
 calibrated in single mode with the default settings; its cues are those of its verdict: the mean
 confidence of the keypoints its pose rests on, the share of its rendered outline on image edges,
-and the number of keypoints used. Printed: per cue, the ROC AUC of separating the frames more
+the distance from the other frames' poses (`consensus_m`) and the number of keypoints used. Printed: per cue, the ROC AUC of separating the frames more
 than `--far-mm` (ADD) off from the others (1 = perfect, 0.5 = chance) and the cue's median in
 both groups; then, for a grid of the two thresholds, the share of frames flagged, of the far
 frames flagged and of the others flagged, and the median ADD of the flagged and the unflagged
@@ -45,7 +45,8 @@ def frame_cues(path: str, model, model_path: str | None, cfg: CalibrationConfig,
     rows = []
     for i, (T, v) in enumerate(zip(cal.T_frames, cal.frame_verdicts)):
         if T is not None:
-            rows.append({"add_m": add_error(T, T_true, dream[i]), "confidence": v["confidence"], "edge_share": v.get("edge_share", np.nan), "keypoints": int(cal.used[i].sum())})
+            rows.append({"add_m": add_error(T, T_true, dream[i]), "confidence": v["confidence"], "edge_share": v.get("edge_share", np.nan), "keypoints": int(cal.used[i].sum()),
+                         "consensus_m": v.get("consensus_m", np.nan)})
     return rows
 
 
@@ -74,11 +75,13 @@ def main() -> None:
     print(f"{len(paths)} episodes, {len(rows)} frames with a pose, {int(far.sum())} more than {args.far_mm:g} mm off\n")
     print("| cue | ROC AUC (higher = good frames) | median, frames within | median, frames beyond |")
     print("|---|---|---|---|")
-    for key in ("confidence", "edge_share", "keypoints"):
+    for key in ("confidence", "edge_share", "keypoints", "consensus_m"):
         v = np.array([r[key] for r in rows], dtype=float)
-        print(f"| {key} | {roc_auc(v, ~far):.3f} | {np.nanmedian(v[~far]):.3f} | {np.nanmedian(v[far]) if far.any() else float('nan'):.3f} |")
+        score = -v if key == "consensus_m" else v  # far from the other frames' poses = bad
+        print(f"| {key} | {roc_auc(score, ~far):.3f} | {np.nanmedian(v[~far]):.3f} | {np.nanmedian(v[far]) if far.any() else float('nan'):.3f} |")
     conf = np.array([r["confidence"] for r in rows])
     edge = np.nan_to_num(np.array([r["edge_share"] for r in rows]), nan=1.0)
+    cons = np.nan_to_num(np.array([r["consensus_m"] for r in rows], dtype=float), nan=0.0)
     med = lambda m: f"{np.median(add[m]):.0f}" if m.any() else "-"  # noqa: E731
     share = lambda a, b: f"{100 * a[b].mean():.0f}%" if b.any() else "-"  # noqa: E731
     print(f"\nthresholds (default: confidence {cfg.frame_doubtful_confidence:g}, edge share {cfg.frame_doubtful_edge_share:g}):")
@@ -88,6 +91,13 @@ def main() -> None:
         for e in (0.5, 0.6, 0.7, 0.8):
             flag = (conf < c) | (edge < e)
             print(f"| {c:g} | {e:g} | {100 * flag.mean():.0f}% | {share(flag, far)} | {share(flag, ~far)} | {med(flag)} / {med(~flag)} |")
+    print(f"\nwith the consensus cue (default {1000 * cfg.frame_doubtful_consensus_m:g} mm), alone and beside the default confidence and edge-share thresholds:")
+    print("| consensus above mm | cues | flagged | far frames flagged | others flagged | median ADD mm flagged / unflagged |")
+    print("|---|---|---|---|---|---|")
+    others = (conf < cfg.frame_doubtful_confidence) | (edge < cfg.frame_doubtful_edge_share)
+    for m in (20, 30, 50, 80, 100, 150):
+        for name, flag in (("consensus alone", cons > m / 1000), ("all three", (cons > m / 1000) | others)):
+            print(f"| {m:g} | {name} | {100 * flag.mean():.0f}% | {share(flag, far)} | {share(flag, ~far)} | {med(flag)} / {med(~flag)} |")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 noise and outliers), so the geometry is tested apart from the network."""
 
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -154,6 +156,31 @@ def test_frame_verdict_names_each_cue_below_its_threshold():
     assert v["label"] == "doubtful" and len(v["reasons"]) == 1 and "outline" in v["reasons"][0]
     assert len(frame_verdict(0.1, 0.4, cfg)["reasons"]) == 2
     assert "edge_share" not in frame_verdict(0.5, None, cfg)
+    assert frame_verdict(0.5, 0.9, cfg, consensus_m=0.2)["label"] == "doubtful"
+    assert frame_verdict(0.5, 0.9, cfg, consensus_m=0.01) == {"label": "usable", "reasons": [], "confidence": 0.5, "edge_share": 0.9, "consensus_m": 0.01}
+
+
+def test_a_frame_whose_pose_disagrees_with_the_others_is_doubtful(episode_dir, panda):
+    """Frame 3's detections are consistent but show the robot 10 cm further right and away than
+    it is (a confident, wrong pose): the frame is flagged by how far it lies from the other
+    frames' poses, and the episode pose of single mode leaves it out."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 0.3, 0.0)
+    T_wrong = T_true.copy()
+    T_wrong[:3, 3] += [0.1, 0.0, 0.1]
+    pts = panda.keypoints(torch.as_tensor(ep.joints), "ctrnetx").numpy()[3]
+    c = pts @ T_wrong[:3, :3].T + T_wrong[:3, 3]
+    det.uv[3] = np.stack([ep.intrinsics.fx * c[:, 0] / c[:, 2] + ep.intrinsics.cx, ep.intrinsics.fy * c[:, 1] / c[:, 2] + ep.intrinsics.cy], -1)
+    cfg = CalibrationConfig(mode="single", bootstrap=0, outline=False)
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    v = cal.frame_verdicts
+    assert v[3]["label"] == "doubtful" and v[3]["consensus_m"] > 0.1 and "frames together" in v[3]["reasons"][0]
+    assert all(v[i]["label"] == "usable" and v[i]["consensus_m"] < 0.01 for i in range(len(ep)) if i != 3)
+    assert cal.summary["frame_verdicts"]["consensus_measured"] and cal.summary["frame_verdicts"]["doubtful"] == 1
+    assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["add_m"] < 0.005
+    off = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, dataclasses.replace(cfg, frame_doubtful_consensus_m=0.0))
+    assert off.frame_verdicts[3]["label"] == "usable"  # 0 turns the cue off
 
 
 def test_combine_poses_ignores_an_outlier_frame():

@@ -86,6 +86,33 @@ def test_keypoints_the_teacher_missed_are_labelled_where_the_rendered_robot_show
     assert np.array_equal(lab.weight[~missed], plain.weight[~missed])
 
 
+def test_the_mask_target_can_be_the_robot_rendered_at_the_episode_pose(episode_dir, panda):
+    """The teacher's masks are wrong (the whole frame is robot); with `mask_target="rendered"` the
+    mask targets are the robot's silhouette under the episode pose, which matches the true masks."""
+    from ctrnetx.eval.metrics import mask_iou
+    from ctrnetx.train.selftrain import episode_masks
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, _, _ = _true_detections(ep, panda, np.random.default_rng(3))
+    true = episode_masks(ep, 60, 80) > 0.5
+    cfg = PseudoLabelConfig(episodes=[], out="unused", outline=False)
+    plain, rec_plain = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg)
+    assert rec_plain["mask_target"] == "teacher" and np.array_equal(plain.mask, det.mask_prob)
+    lab, rec = label_episode(ep, panda, "dense", list(panda.part_names), det, dataclasses.replace(cfg, mask_target="rendered"))
+    assert rec["mask_target"] == "rendered" and lab.mask.shape == det.mask_prob.shape
+    assert 0.0 <= lab.mask.min() and lab.mask.max() <= 1.0
+    iou = [mask_iou(lab.mask[t] > 0.5, true[t]) for t in range(len(ep))]
+    assert min(iou) > 0.8, iou
+    assert max(mask_iou(plain.mask[t] > 0.5, true[t]) for t in range(len(ep))) < 0.5
+    assert np.array_equal(lab.weight, plain.weight)  # the keypoint labels do not change
+
+
+def test_an_unknown_mask_target_is_refused(episode_dir, panda, tmp_path):
+    ep = load_episode(episode_dir, panda.joint_names)
+    with pytest.raises(InputError, match="mask target"):
+        selftrain_labels(PseudoLabelConfig(episodes=[episode_dir], out=str(tmp_path / "run"), mask_target="teacher's"), [ep], progress=False)
+
+
 def test_a_keypoint_projected_outside_the_image_gets_no_peak(episode_dir, panda):
     ep = load_episode(episode_dir, panda.joint_names)
     det, T, kp3d = _true_detections(ep, panda, np.random.default_rng(1))

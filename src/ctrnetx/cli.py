@@ -370,6 +370,7 @@ def selftrain_cmd(
     max_episode_error: float = typer.Option(0.02, help="labels: episodes whose median reprojection error is above this fraction of the image diagonal give no labels."),
     max_outline_episode_error: float = typer.Option(0.04, help="labels: the same limit for episodes whose pose was refined on the robot's outline (the labels then rest on the outline; the keypoints' error is mostly the bias being removed)."),
     render_weight: float = typer.Option(0.0, min=0.0, help="labels: weight of labels for keypoints the model missed where the robot rendered at the episode's pose shows them; 0 = none."),
+    mask_target: str = typer.Option("teacher", help="labels: robot-mask targets, 'teacher' (the starting model's masks) or 'rendered' (the robot's silhouette rendered at each episode's pose)."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (default 5e-5, Adam(W))."),
     frames_per_step: int = typer.Option(4, help="silhouette: frames of one episode per step."),
     pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="silhouette: weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only."),
@@ -384,7 +385,7 @@ def selftrain_cmd(
     if method == "labels":
         from ctrnetx.train.pseudo_labels import selftrain_episodes
 
-        overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error, "render_weight": render_weight}
+        overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error, "render_weight": render_weight, "mask_target": mask_target}
         if lr is not None:
             overrides["lr"] = lr
         r = selftrain_episodes(episodes, str(out), str(init) if init else None, [str(x) for x in source or []], source_frames, note=typer.echo, progress=sys.stderr.isatty(), **overrides)

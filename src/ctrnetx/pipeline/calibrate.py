@@ -107,6 +107,11 @@ class CalibrationConfig:
     # "usable"; chosen on the tuning episodes (seeds 6001 / 6002, model v9), docs/error_budget.md
     frame_doubtful_confidence: float = 0.3
     frame_doubtful_edge_share: float = 0.6
+    # ... or when its pose puts the robot's keypoints further (mean distance, m) from where the
+    # robust mean of all frames' poses puts them: the camera is taken as fixed, so a frame that
+    # disagrees with the others is wrong (needs 3 frames with a pose; 0 = off). Chosen on the
+    # tuning episodes (model v11, `bench/frame_verdicts.py`)
+    frame_doubtful_consensus_m: float = 0.08
     # single mode with the outline: each frame's pose is also solved without the keypoints of the
     # part the tool is mounted on (`Robot.tool_part`; a foreign tool hides or changes what is
     # around them), both candidates are fitted to the frame's outline, and the one with more of
@@ -425,13 +430,16 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     return {"label": label, "reasons": reasons}
 
 
-def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationConfig) -> dict:
+def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationConfig, consensus_m: float | None = None) -> dict:
     """A single frame's pose: `{"label": "usable" | "doubtful", "reasons": [...], ...}` from the
-    mean confidence of the keypoints it rests on and the share of its rendered outline on image
-    edges (None: not measured, the outline is off). On the tuning episodes the two flag 77 % of
-    the frames more than 100 mm off and 11 % of the others (`bench/frame_verdicts.py`); there is
-    no "good": among the frames that pass, neither cue separates the precise from the rest."""
+    mean confidence of the keypoints it rests on, the share of its rendered outline on image
+    edges (None: not measured, the outline is off) and how far (m) its pose puts the robot's
+    keypoints from where the robust mean of the episode's frame poses puts them (None: too few
+    frames with a pose). There is no "good": among the frames that pass, no cue separates the
+    precise from the rest (`bench/frame_verdicts.py`)."""
     reasons = []
+    if consensus_m is not None and cfg.frame_doubtful_consensus_m > 0 and consensus_m > cfg.frame_doubtful_consensus_m:
+        reasons.append(f"its pose puts the robot {1000 * consensus_m:.0f} mm from where the episode's frames together put it (doubtful above {1000 * cfg.frame_doubtful_consensus_m:.0f} mm; the camera is taken as fixed)")
     if confidence < cfg.frame_doubtful_confidence:
         reasons.append(f"the keypoints it rests on have a mean confidence of {confidence:.2f} (doubtful below {cfg.frame_doubtful_confidence:g})")
     if edge_share is not None and edge_share < cfg.frame_doubtful_edge_share:
@@ -439,7 +447,31 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     record = {"label": "doubtful" if reasons else "usable", "reasons": reasons, "confidence": round(float(confidence), 4)}
     if edge_share is not None:
         record["edge_share"] = round(float(edge_share), 4)
+    if consensus_m is not None:
+        record["consensus_m"] = round(float(consensus_m), 4)
     return record
+
+
+MIN_CONSENSUS_FRAMES = 3  # frame poses needed before a frame is compared with the others
+
+
+def consensus_distances(T_frames: list[np.ndarray | None], kp3d: np.ndarray) -> list[float | None]:
+    """Per frame with a pose, the mean distance (m) between its robot keypoints `kp3d[i] (K, 3)`
+    (base frame) placed by its own pose and by `combine_poses` of all frames' poses; None for
+    frames without a pose, and for all when fewer than `MIN_CONSENSUS_FRAMES` have one."""
+    posed = [T for T in T_frames if T is not None]
+    if len(posed) < MIN_CONSENSUS_FRAMES:
+        return [None] * len(T_frames)
+    T_all = combine_poses(posed)
+    out: list[float | None] = []
+    for T, pts in zip(T_frames, kp3d):
+        if T is None:
+            out.append(None)
+            continue
+        a = pts @ T[:3, :3].T + T[:3, 3]
+        b = pts @ T_all[:3, :3].T + T_all[:3, 3]
+        out.append(float(np.linalg.norm(a - b, axis=1).mean()))
+    return out
 
 
 def resolve_config(cfg: CalibrationConfig, model: KeypointNet) -> CalibrationConfig:
@@ -559,9 +591,10 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         for i, j in enumerate(chosen):
             if j is not None:
                 frame_sources[i], _, used[i] = candidates[i][j]
-        frame_verdicts = [frame_verdict(float(det.confidence[i][used[i]].mean()), shares[i], cfg) if T is not None else None for i, T in enumerate(T_frames)]
+        consensus = consensus_distances(T_frames, kp3d)
+        frame_verdicts = [frame_verdict(float(det.confidence[i][used[i]].mean()), shares[i], cfg, consensus[i]) if T is not None else None for i, T in enumerate(T_frames)]
         labels = [v["label"] for v in frame_verdicts if v is not None]
-        summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline)}
+        summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline), "consensus_measured": any(c is not None for c in consensus)}
         posed = [T for T in T_frames if T is not None]
         usable = [T for T, v in zip(T_frames, frame_verdicts) if v is not None and v["label"] == "usable"]
         good = usable or posed  # the episode estimate: the usable frames' poses, else all

@@ -29,8 +29,9 @@ with a single `T_cam_base`. Each round:
    outline lies on image edges) or where fewer than `min_labels_per_frame` detections per frame
    agree with it give no labels;
 3. the student learns those labels on strongly augmented copies of the frames (the pre-training
-   augmentations: geometry, colour, blur, noise, occluders), with the teacher's robot mask and
-   part probabilities as soft targets, mixed with labelled synthetic frames of the pre-training
+   augmentations: geometry, colour, blur, noise, occluders), with the teacher's robot mask (or,
+   with `mask_target="rendered"`, the robot's silhouette rendered at the episode pose) and part
+   probabilities as soft targets, mixed with labelled synthetic frames of the pre-training
    domain (`source`; without them the model drifted on the measured domain shift, README).
 
 No ground truth is read and no checkpoint is chosen by a score: the run's result is its last
@@ -90,6 +91,7 @@ class PseudoLabelConfig:
     label_at: str = "projection"  # where such a label sits: "projection" (at the episode's pose: the pose averages the detections' noise) or "detection"
     render_weight: float = 0.0  # weight of labels at the projection of keypoints the robot rendered at the episode pose shows, where the teacher missed them; 0 = none
     render_depth_tolerance_m: float = 0.02  # ... a keypoint shows when its link covers a pixel within 2 px of it at a depth this close to its own
+    mask_target: str = "teacher"  # the robot-mask target: "teacher" (its predicted masks) or "rendered" (the robot's silhouette at the episode pose; the teacher's where the robot has no URDF to render)
     fill_weight: float = 0.0  # weight of labels at the projection of keypoints the teacher missed; 0 = none (0.3 was worse on validation episodes)
     out_of_frame_weight: float = 1.0  # weight of "no peak" for keypoints projected outside the image
     out_of_frame_margin: float = 0.03  # ... by more than this fraction of the diagonal
@@ -171,7 +173,8 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     mu = np.clip(at_mask[..., 0], 0, w - 1).astype(int)
     mv = np.clip(at_mask[..., 1], 0, h - 1).astype(int)
     frame = np.broadcast_to(np.arange(len(ep))[:, None], mu.shape)
-    rendered = ~detected & inside & rendered_visibility(robot, keypoint_set, ep, T_label, proj, z, cfg.render_depth_tolerance_m) if cfg.render_weight > 0 else np.zeros_like(detected)
+    views = render_episode(robot, ep, T_label) if cfg.render_weight > 0 or cfg.mask_target == "rendered" else None
+    rendered = ~detected & inside & rendered_visibility(robot, keypoint_set, views, proj, z, cfg.render_depth_tolerance_m) if cfg.render_weight > 0 and views is not None else np.zeros_like(detected)
     filled = ~detected & ~rendered & inside & (grown[frame, mv, mu] > 0) if cfg.fill_weight > 0 else np.zeros_like(detected)
     out = ~detected & far_out & (cfg.out_of_frame_weight > 0)
     proj_safe = np.nan_to_num(proj, nan=-1e4, posinf=-1e4, neginf=-1e4)
@@ -180,39 +183,62 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     if detected.sum() < cfg.min_labels_per_frame * len(ep):
         return None, {**record, "detected": int(detected.sum()), "skipped": "too few detections agree with the pose"}
     counts = {"detected": int(detected.sum()), "rendered": int(rendered.sum()), "filled": int(filled.sum()), "out_of_frame": int(out.sum()), "none": int((weight == 0).sum())}
-    labels = EpisodeLabels(uv.astype(np.float32), weight, ~out, det.mask_prob.astype(np.float32), det.part_prob.astype(np.float32), counts)
+    mask = rendered_silhouettes(views, h, w) if cfg.mask_target == "rendered" and views is not None else det.mask_prob
+    record["mask_target"] = "rendered" if mask is not det.mask_prob else "teacher"
+    labels = EpisodeLabels(uv.astype(np.float32), weight, ~out, mask.astype(np.float32), det.part_prob.astype(np.float32), counts)
     return labels, {**record, **counts}
 
 
-def rendered_visibility(robot: Robot, keypoint_set: str, ep: Episode, T_cam_base: np.ndarray, proj: np.ndarray, z: np.ndarray, depth_tolerance_m: float, window_px: int = 2) -> np.ndarray:
-    """`(T, K)` bool: keypoint k of frame t shows in the robot rendered at `T_cam_base` (4, 4) with
-    the frame's joints: a pixel of its own link within `window_px` of its projection `proj (T, K,
-    2)` px has a rendered depth within `depth_tolerance_m` of the keypoint's `z (T, K)` m. One render
-    per distinct joint configuration. All False when the robot has no URDF file to render."""
+def render_episode(robot: Robot, ep: Episode, T_cam_base: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """The robot rendered at `T_cam_base` (4, 4) with each frame's joints, at the episode's image
+    size: per frame `(seg (H, W) int16, depth (H, W) m)` as in `render.synthetic` (seg >= 0: a link
+    of the robot; depth inf off the robot), one render per distinct joint configuration (frames
+    with the same joints share the arrays). The URDF's meshes only: a tool that is not in it does
+    not show. None when the robot has no URDF file to render."""
     from ctrnetx.render.synthetic import RenderSettings, SyntheticRenderer
 
-    shows = np.zeros(z.shape, dtype=bool)
     if robot.urdf.source_path is None:
-        return shows
-    link = np.array([robot.link_index(name) for name in robot.keypoint_set(keypoint_set).links])
-    intr = ep.intrinsics
+        return None
     renderer = SyntheticRenderer(robot, robot.urdf.source_path, RenderSettings(max_faces_per_mesh=2000), num_props=0)
     views: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+    frames = []
     try:
         for t in range(len(ep)):
             key = np.asarray(ep.joints[t], dtype=np.float64).tobytes()
             if key not in views:
                 renderer.set_joints(ep.joints[t])
-                view = renderer.render(intr, T_cam_base, rgb=False)
+                view = renderer.render(ep.intrinsics, T_cam_base, rgb=False)
                 views[key] = (view.seg, view.depth)
-            seg, depth = views[key]
-            for k in np.nonzero(in_image(proj[t], intr.width, intr.height, z[t]))[0]:
-                u, v = int(round(proj[t, k, 0])), int(round(proj[t, k, 1]))
-                win = (slice(max(0, v - window_px), v + window_px + 1), slice(max(0, u - window_px), u + window_px + 1))
-                shows[t, k] = bool(np.any((seg[win] == link[k]) & (np.abs(depth[win] - z[t, k]) < depth_tolerance_m)))
+            frames.append(views[key])
     finally:
         renderer.close()
+    return frames
+
+
+def rendered_visibility(robot: Robot, keypoint_set: str, views: list[tuple[np.ndarray, np.ndarray]], proj: np.ndarray, z: np.ndarray, depth_tolerance_m: float, window_px: int = 2) -> np.ndarray:
+    """`(T, K)` bool: keypoint k of frame t shows in the rendered robot `views` (`render_episode`):
+    a pixel of its own link within `window_px` of its projection `proj (T, K, 2)` px has a rendered
+    depth within `depth_tolerance_m` of the keypoint's `z (T, K)` m."""
+    shows = np.zeros(z.shape, dtype=bool)
+    link = np.array([robot.link_index(name) for name in robot.keypoint_set(keypoint_set).links])
+    for t, (seg, depth) in enumerate(views):
+        for k in np.nonzero(in_image(proj[t], seg.shape[1], seg.shape[0], z[t]))[0]:
+            u, v = int(round(proj[t, k, 0])), int(round(proj[t, k, 1]))
+            win = (slice(max(0, v - window_px), v + window_px + 1), slice(max(0, u - window_px), u + window_px + 1))
+            shows[t, k] = bool(np.any((seg[win] == link[k]) & (np.abs(depth[win] - z[t, k]) < depth_tolerance_m)))
     return shows
+
+
+def rendered_silhouettes(views: list[tuple[np.ndarray, np.ndarray]], height: int, width: int) -> np.ndarray:
+    """`(T, height, width)` float32 in [0, 1]: the share of each pixel the rendered robot `views`
+    (`render_episode`) cover, at the teacher's mask resolution (area resampling)."""
+    cache: dict[int, np.ndarray] = {}
+    out = np.empty((len(views), height, width), dtype=np.float32)
+    for t, (seg, _) in enumerate(views):
+        if id(seg) not in cache:
+            cache[id(seg)] = cv2.resize((seg >= 0).astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
+        out[t] = cache[id(seg)]
+    return out
 
 
 def grow_masks(masks: np.ndarray, size: int = 5) -> np.ndarray:
@@ -305,6 +331,8 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
         raise InputError(f"source fraction must be in [0, 1), got {cfg.source_fraction}: some of every batch must be the episodes' frames")
     if cfg.label_at not in ("projection", "detection"):
         raise InputError(f"unknown label position '{cfg.label_at}': use projection or detection")
+    if cfg.mask_target not in ("teacher", "rendered"):
+        raise InputError(f"unknown mask target '{cfg.mask_target}': use teacher or rendered")
     torch.manual_seed(cfg.seed)
     model = load_model(cfg.init)
     robot = load_robot(model.cfg.robot)
@@ -369,7 +397,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
                 b2 = _random_batch(source, n_src, rng)
                 batch = {k: torch.cat([batch[k], b2[k]]) for k in ("image", "uv", "in_frame", "weight", "mask", "parts")}
             out = model(batch["image"].contiguous(memory_format=torch.channels_last))
-            loss, parts_loss = keypoint_loss(out, batch, codec, cfg)  # soft mask and part targets from the teacher
+            loss, parts_loss = keypoint_loss(out, batch, codec, cfg)  # soft mask and part targets (`EpisodeLabels.mask`, `.parts`)
             apply_gradients(model, opt, loss)
             step += 1
             bar.update(1)
