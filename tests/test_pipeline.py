@@ -83,7 +83,9 @@ def test_single_mode_flags_frames_on_weak_keypoints_and_pools_the_others(episode
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
     labels = [v["label"] for v in cal.frame_verdicts]
     assert labels == ["doubtful"] * 7 + ["usable"] * (len(ep) - 7)
-    assert cal.summary["frame_verdicts"] == {"usable": len(ep) - 7, "doubtful": 7, "edge_share_measured": False}
+    assert cal.summary["frame_verdicts"] == {"usable": len(ep) - 7, "doubtful": 7, "edge_share_measured": False, "consensus_measured": True}
+    # the consensus is that of the frames the other cues trust, not of the shifted majority
+    assert all(v["consensus_m"] < 0.01 for v in cal.frame_verdicts[7:]) and all(v["consensus_m"] > 0.03 for v in cal.frame_verdicts[:7])
     assert cal.summary["combined_from"] == "usable frames"
     assert "confidence" in cal.frame_records()[0]["verdict"]["reasons"][0]
     assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["add_m"] < 0.01
@@ -175,7 +177,7 @@ def test_a_frame_whose_pose_disagrees_with_the_others_is_doubtful(episode_dir, p
     cfg = CalibrationConfig(mode="single", bootstrap=0, outline=False)
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
     v = cal.frame_verdicts
-    assert v[3]["label"] == "doubtful" and v[3]["consensus_m"] > 0.1 and "frames together" in v[3]["reasons"][0]
+    assert v[3]["label"] == "doubtful" and v[3]["consensus_m"] > 0.1 and "other frames' poses" in v[3]["reasons"][0]
     assert all(v[i]["label"] == "usable" and v[i]["consensus_m"] < 0.01 for i in range(len(ep)) if i != 3)
     assert cal.summary["frame_verdicts"]["consensus_measured"] and cal.summary["frame_verdicts"]["doubtful"] == 1
     assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["add_m"] < 0.005

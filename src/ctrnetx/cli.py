@@ -100,7 +100,7 @@ def calibrate_cmd(
     outline_starts: bool = typer.Option(True, help="batch: try copies of the keypoint estimate scaled in depth and turned across the view as starts for the outline alignment (about 8-20 s of it)."),
     zoom: bool = typer.Option(True, help="Detect again on a crop around a robot that spans less than 40 % of the image (a far camera), so that the network sees it at the size it was trained on; where the first pass finds no robot in most frames, search for it on tiles first."),
     tool_part_check: bool = typer.Option(True, help="single, with the outline: also solve each frame without the keypoints of the part the tool is mounted on (a foreign tool) and keep whichever pose puts more of its outline on image edges."),
-    adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, where the detections agree with it or the rendered robot shows a keypoint; synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
+    adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, where the detections agree with it or the rendered robot shows a keypoint, and the rendered robot's silhouette as mask target; synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
@@ -136,6 +136,11 @@ ADAPT_ROUNDS = 5
 # a keypoint (`PseudoLabelConfig.render_weight`); panda_1 (development): single-frame AUC 65.7
 # without them, 76.2 with them, its close-ups 0 -> 50.9; held-out syn_shift/2 55.1 -> 55.9 (README)
 ADAPT_RENDER_WEIGHT = 1.0
+# robot-mask targets of `calibrate --adapt` (`PseudoLabelConfig.mask_target`): the robot's
+# silhouette at the episode pose instead of the teacher's masks; panda_1 (development): the
+# adapted model's mask IoU 0.40 -> 0.78, single-frame AUC 76.2 -> 73.9; held-out syn_shift/2
+# 55.9 -> 59.6 (README)
+ADAPT_MASK_TARGET = "rendered"
 
 
 def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
@@ -149,7 +154,8 @@ def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int
         raise InputError(f"episode folder not found: {episode}")
     try:
         r = selftrain_episodes([str(episode)], str(run), str(init) if init else None, source_frames=source_frames, note=typer.echo,
-                               progress=sys.stderr.isatty(), source_fraction=ADAPT_SOURCE_FRACTION, rounds=ADAPT_ROUNDS, steps_per_round=steps, render_weight=ADAPT_RENDER_WEIGHT)
+                               progress=sys.stderr.isatty(), source_fraction=ADAPT_SOURCE_FRACTION, rounds=ADAPT_ROUNDS, steps_per_round=steps, render_weight=ADAPT_RENDER_WEIGHT,
+                               mask_target=ADAPT_MASK_TARGET)
     except NoPseudoLabelsError as e:
         typer.echo(f"adaptation skipped, calibrating with the starting model: {e}")
         return None

@@ -108,9 +108,10 @@ class CalibrationConfig:
     frame_doubtful_confidence: float = 0.3
     frame_doubtful_edge_share: float = 0.6
     # ... or when its pose puts the robot's keypoints further (mean distance, m) from where the
-    # robust mean of all frames' poses puts them: the camera is taken as fixed, so a frame that
-    # disagrees with the others is wrong (needs 3 frames with a pose; 0 = off). Chosen on the
-    # tuning episodes (model v11, `bench/frame_verdicts.py`)
+    # robust mean of the poses of the frames that pass the two cues above (of all frames' poses
+    # when fewer than 3 pass) puts them: the camera is taken as fixed, so a frame that disagrees
+    # with the others is wrong (needs 3 frames with a pose; 0 = off). Chosen on the tuning
+    # episodes (model v11, `bench/frame_verdicts.py`)
     frame_doubtful_consensus_m: float = 0.08
     # single mode with the outline: each frame's pose is also solved without the keypoints of the
     # part the tool is mounted on (`Robot.tool_part`; a foreign tool hides or changes what is
@@ -434,16 +435,16 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     """A single frame's pose: `{"label": "usable" | "doubtful", "reasons": [...], ...}` from the
     mean confidence of the keypoints it rests on, the share of its rendered outline on image
     edges (None: not measured, the outline is off) and how far (m) its pose puts the robot's
-    keypoints from where the robust mean of the episode's frame poses puts them (None: too few
-    frames with a pose). There is no "good": among the frames that pass, no cue separates the
+    keypoints from where the episode's other frames put them (`consensus_distances`; None: too
+    few frames with a pose). There is no "good": among the frames that pass, no cue separates the
     precise from the rest (`bench/frame_verdicts.py`)."""
     reasons = []
-    if consensus_m is not None and cfg.frame_doubtful_consensus_m > 0 and consensus_m > cfg.frame_doubtful_consensus_m:
-        reasons.append(f"its pose puts the robot {1000 * consensus_m:.0f} mm from where the episode's frames together put it (doubtful above {1000 * cfg.frame_doubtful_consensus_m:.0f} mm; the camera is taken as fixed)")
     if confidence < cfg.frame_doubtful_confidence:
         reasons.append(f"the keypoints it rests on have a mean confidence of {confidence:.2f} (doubtful below {cfg.frame_doubtful_confidence:g})")
     if edge_share is not None and edge_share < cfg.frame_doubtful_edge_share:
         reasons.append(f"{100 * edge_share:.0f} % of the robot's rendered outline lies on image edges (doubtful below {100 * cfg.frame_doubtful_edge_share:.0f} %)")
+    if consensus_m is not None and cfg.frame_doubtful_consensus_m > 0 and consensus_m > cfg.frame_doubtful_consensus_m:
+        reasons.append(f"its pose puts the robot {1000 * consensus_m:.0f} mm from where the other frames' poses put it (doubtful above {1000 * cfg.frame_doubtful_consensus_m:.0f} mm; the camera is taken as fixed)")
     record = {"label": "doubtful" if reasons else "usable", "reasons": reasons, "confidence": round(float(confidence), 4)}
     if edge_share is not None:
         record["edge_share"] = round(float(edge_share), 4)
@@ -455,14 +456,16 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
 MIN_CONSENSUS_FRAMES = 3  # frame poses needed before a frame is compared with the others
 
 
-def consensus_distances(T_frames: list[np.ndarray | None], kp3d: np.ndarray) -> list[float | None]:
+def consensus_distances(T_frames: list[np.ndarray | None], kp3d: np.ndarray, trusted: list[bool]) -> list[float | None]:
     """Per frame with a pose, the mean distance (m) between its robot keypoints `kp3d[i] (K, 3)`
-    (base frame) placed by its own pose and by `combine_poses` of all frames' poses; None for
+    (base frame) placed by its own pose and by `combine_poses` of the `trusted` frames' poses (of
+    all frames' poses when fewer than `MIN_CONSENSUS_FRAMES` trusted ones have one); None for
     frames without a pose, and for all when fewer than `MIN_CONSENSUS_FRAMES` have one."""
     posed = [T for T in T_frames if T is not None]
+    chosen = [T for T, ok in zip(T_frames, trusted) if T is not None and ok]
     if len(posed) < MIN_CONSENSUS_FRAMES:
         return [None] * len(T_frames)
-    T_all = combine_poses(posed)
+    T_all = combine_poses(chosen if len(chosen) >= MIN_CONSENSUS_FRAMES else posed)
     out: list[float | None] = []
     for T, pts in zip(T_frames, kp3d):
         if T is None:
@@ -591,8 +594,11 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         for i, j in enumerate(chosen):
             if j is not None:
                 frame_sources[i], _, used[i] = candidates[i][j]
-        consensus = consensus_distances(T_frames, kp3d)
-        frame_verdicts = [frame_verdict(float(det.confidence[i][used[i]].mean()), shares[i], cfg, consensus[i]) if T is not None else None for i, T in enumerate(T_frames)]
+        conf = [float(det.confidence[i][used[i]].mean()) if T is not None else 0.0 for i, T in enumerate(T_frames)]
+        # the frames the model's own cues trust set the consensus the third cue compares with
+        trusted = [T is not None and frame_verdict(conf[i], shares[i], cfg)["label"] == "usable" for i, T in enumerate(T_frames)]
+        consensus = consensus_distances(T_frames, kp3d, trusted)
+        frame_verdicts = [frame_verdict(conf[i], shares[i], cfg, consensus[i]) if T is not None else None for i, T in enumerate(T_frames)]
         labels = [v["label"] for v in frame_verdicts if v is not None]
         summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline), "consensus_measured": any(c is not None for c in consensus)}
         posed = [T for T in T_frames if T is not None]
