@@ -20,6 +20,7 @@ from tqdm import tqdm
 from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
 from ctrnetx.data.io import read_image, write_json
 from ctrnetx.errors import InputError
+from ctrnetx.eval.metrics import add_error
 from ctrnetx.geometry.intrinsics import in_image, project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
@@ -466,15 +467,7 @@ def consensus_distances(T_frames: list[np.ndarray | None], kp3d: np.ndarray, tru
     if len(posed) < MIN_CONSENSUS_FRAMES:
         return [None] * len(T_frames)
     T_all = combine_poses(chosen if len(chosen) >= MIN_CONSENSUS_FRAMES else posed)
-    out: list[float | None] = []
-    for T, pts in zip(T_frames, kp3d):
-        if T is None:
-            out.append(None)
-            continue
-        a = pts @ T[:3, :3].T + T[:3, 3]
-        b = pts @ T_all[:3, :3].T + T_all[:3, 3]
-        out.append(float(np.linalg.norm(a - b, axis=1).mean()))
-    return out
+    return [None if T is None else add_error(T, T_all, pts) for T, pts in zip(T_frames, kp3d)]
 
 
 def resolve_config(cfg: CalibrationConfig, model: KeypointNet) -> CalibrationConfig:
