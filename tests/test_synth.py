@@ -405,3 +405,42 @@ def test_board_images_are_two_toned_patterns():
         assert img.shape == (64, 96, 3) and img.dtype == np.uint8
         assert 0.05 < dark.mean() < 0.8  # a pattern, not a blank or a black plate
         assert len(np.unique(grey)) == 2  # one ink, one paper
+
+
+def test_a_base_mount_is_scenery_under_the_base_and_the_table_lies_at_its_foot(panda):
+    """A mount under the base (`p_base_mount`) is rendered as another object, hides none of the
+    robot's pixels from a camera above it, and puts the table at its foot."""
+    from ctrnetx.data.scenes import sample_joints
+    from ctrnetx.data.synth import SampleMaker
+    from ctrnetx.render.synthetic import OTHER_OBJECT
+
+    cfg = config_from_options("full", 160, 120, 5)
+    cl = cfg.randomization.clutter
+    cl.p_base_mount, cl.p_table, cl.num_distractors = 1.0, 1.0, (0, 0)
+    maker = SampleMaker(panda, cfg)
+    r = maker.renderer
+    try:
+        for seed in range(4):
+            rng = np.random.default_rng(seed)
+            q = sample_joints(panda, rng, cfg.joints)
+            scene = maker.new_scene(rng, q, "full")
+            assert any(_prop_z(r, p) > -50 for p in r.mount_parts), "no mount placed"
+            assert scene.table is not None and -0.85 < scene.table.height_m < -0.009  # at the mount's foot, not at z = 0
+            raw_mounted = r.render(scene.intr, scene.T_cam_base, scene.light)  # before the table is drawn
+            with_mount = maker.render_frame(np.random.default_rng(0), scene, q)
+            for prop in r.mount_parts:
+                r.place_prop(prop, None)
+            raw_bare = r.render(scene.intr, scene.T_cam_base, scene.light)
+            without = maker.render_frame(np.random.default_rng(0), scene, q)
+            assert (raw_mounted.seg == OTHER_OBJECT).sum() > 50 and (raw_bare.seg == OTHER_OBJECT).sum() == 0
+            assert np.linalg.inv(scene.T_cam_base)[2, 3] > 0.05  # the camera looks down on the mount
+            np.testing.assert_array_equal(with_mount["seg"] >= 0, without["seg"] >= 0)
+    finally:
+        maker.close()
+
+
+def _prop_z(renderer, prop) -> float:
+    """The z (m) of a prop's body in the renderer's pybullet world; hidden props sit at z = -100."""
+    import pybullet as pb
+
+    return pb.getBasePositionAndOrientation(prop.body, physicsClientId=renderer.client)[0][2]

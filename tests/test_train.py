@@ -49,8 +49,18 @@ def test_run_folder_keeps_the_rng_state_and_checks_settings(tmp_path):
     run.claim({"a": 1, "steps": 20, "sizes": (3, 4)}, may_change=("steps",))  # tuples read back as lists: still the same
     with open(run.config_path) as f:
         assert json.load(f)["steps"] == 20
-    with pytest.raises(InputError, match="other settings"):
+    with pytest.raises(InputError, match=r"other settings \(a\)"):
         run.claim({"a": 2, "steps": 20, "sizes": (3, 4)}, may_change=("steps",))
+    # a field added after the run was made: its default is what the older run did, another value is not
+    run.claim({"a": 1, "steps": 20, "sizes": (3, 4), "new": 0.0}, may_change=("steps",), defaults={"new": 0.0, "a": 5})
+    with open(run.config_path) as f:
+        assert json.load(f)["new"] == 0.0
+    other = RunFolder(str(tmp_path / "older"))
+    other.claim({"a": 1})
+    with pytest.raises(InputError, match=r"other settings \(new\)"):
+        other.claim({"a": 1, "new": 1.0}, defaults={"new": 0.0})
+    with pytest.raises(InputError, match="other settings"):
+        other.claim({"a": 1, "new": 0.0})  # without defaults a missing field is a change
     torch.manual_seed(7)
     run.save({"step": 3})
     expected = torch.rand(3)

@@ -255,14 +255,59 @@ class SampleMaker:
             return prop, T, (*random_color(rng), 1.0), self.textures[int(rng.integers(len(self.textures)))]
         return prop, T, (*random_color(rng), 1.0), None
 
+    def _base_mount(self, rng: np.random.Generator) -> float:
+        """Place a mount under the robot's base (`ClutterConfig.p_base_mount`), its top at the base
+        frame's z = 0 and turned about z at random: a plate (40 %) or a disc (20 %) 1-4 cm thick and
+        20-60 cm across, a cross of two bars (25 %) or a column 10-25 cm across down to 0.3-0.8 m
+        below the base (15 %). White, light grey, aluminium, black or any colour; a procedural
+        texture on a fifth. Returns the z (m) of its foot, where a table then lies."""
+        from scipy.spatial.transform import Rotation
+
+        r = self.renderer
+        plate, bar, disc = r.mount_parts
+        u = rng.random()
+        if u < 0.85:
+            thick = float(rng.uniform(0.01, 0.04))
+        else:
+            thick = float(rng.uniform(0.3, 0.8))
+        yaw = Rotation.from_euler("z", rng.uniform(0, np.pi)).as_matrix()
+        shade = rng.random()
+        if shade < 0.3:
+            rgba = (*np.full(3, rng.uniform(0.85, 1.0)), 1.0)
+        elif shade < 0.5:
+            rgba = (*np.full(3, rng.uniform(0.55, 0.8)), 1.0)
+        elif shade < 0.75:
+            rgba = (*np.full(3, rng.uniform(0.03, 0.2)), 1.0)
+        else:
+            rgba = (*random_color(rng), 1.0)
+        tex = self.textures[int(rng.integers(len(self.textures)))] if rng.random() < 0.2 else None
+        T = np.eye(4)
+        T[:3, :3] = yaw
+        T[:3, 3] = [rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), -thick / 2]
+        if u < 0.4:
+            r.scale_prop(plate, (rng.uniform(0.1, 0.3), rng.uniform(0.1, 0.3), thick / 2))
+            r.place_prop(plate, T, rgba, tex)
+        elif u < 0.6 or u >= 0.85:
+            radius = rng.uniform(0.1, 0.3) if u < 0.6 else rng.uniform(0.05, 0.125)
+            r.scale_prop(disc, (radius, radius, thick / 2))
+            r.place_prop(disc, T, rgba, tex)
+        else:
+            length, width = rng.uniform(0.12, 0.3), rng.uniform(0.025, 0.07)
+            r.scale_prop(plate, (length, width, thick / 2))
+            r.scale_prop(bar, (width, length, thick / 2))
+            r.place_prop(plate, T, rgba, tex)
+            r.place_prop(bar, T, rgba, tex)
+        return -thick
+
     def _place_clutter(self, rng: np.random.Generator, scene: Scene, robot_pts: np.ndarray) -> None:
         cl = self.cfg.randomization.clutter
         r = self.renderer
         r.hide_all_props()
         scene.table = None
+        foot_z = self._base_mount(rng) if cl.p_base_mount > 0 and rng.random() < cl.p_base_mount else None
         if rng.random() < cl.p_table:
             centre = (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.3, 0.3)))
-            height = float(rng.uniform(*cl.table_height_m))
+            height = float(rng.uniform(*cl.table_height_m)) if foot_z is None else foot_z
             tex = self.texture_images[int(rng.integers(len(self.texture_images)))] if rng.random() < 0.6 else None
             colour = tuple(float(c) for c in random_color(rng))
             scene.table = Table(

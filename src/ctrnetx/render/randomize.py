@@ -59,6 +59,12 @@ class ClutterConfig:
     num_distractors: tuple[int, int] = (0, 6)
     p_occluder: float = 0.35  # chance that one distractor is put between camera and robot
     size_m: Range = (0.02, 0.15)
+    # chance of a mount under the robot's base, as real arms stand on adapter plates, cross-shaped
+    # feet, discs or pedestals, often of another colour than the robot (`SampleMaker._base_mount`):
+    # a plate or disc 1-4 cm thick and 20-60 cm across, a cross of two bars, or a column down to
+    # the floor; a table then lies at the mount's foot. 0: none (and no extra random draw, so a
+    # seed gives the scenes it gave before).
+    p_base_mount: float = 0.0
 
 
 @dataclass

@@ -160,6 +160,8 @@ class SyntheticRenderer:
         # a stand-in gripper (body and two fingers) and a plate mounted beside the tool
         self.tool_parts: list[_Prop] = [self._make_prop(shapes[k % 2 * 2], (0.03, 0.03, 0.03)) for k in range(3)]
         self.tool_plate: _Prop = self._make_prop("box", (0.05, 0.05, 0.003))
+        # a mount under the robot's base (a plate, disc, column or a cross of two bars): scenery
+        self.mount_parts: list[_Prop] = [self._make_prop("box", (0.1, 0.1, 0.01)), self._make_prop("box", (0.1, 0.03, 0.01)), self._make_prop("cylinder", (0.1, 0.1, 0.01))]
         self._tool_seg: dict[int, int] = {}  # prop body -> robot link index it is rendered as
         self.hide_all_props()
 
@@ -176,7 +178,7 @@ class SyntheticRenderer:
         return _Prop(body, shape)
 
     def hide_all_props(self) -> None:
-        for prop in [*self.props, *self.tool_parts, self.tool_plate]:
+        for prop in [*self.props, *self.tool_parts, self.tool_plate, *self.mount_parts]:
             self.place_prop(prop, None)
         self._tool_seg.clear()
 

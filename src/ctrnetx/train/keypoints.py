@@ -162,7 +162,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
     )
     codec = HeatmapCodec(net_cfg.stride, cfg.sigma_px)
     run = RunFolder(cfg.out)
-    run.claim(_config_dict(cfg), may_change=("steps",), what="run")
+    run.claim(_config_dict(cfg), may_change=("steps",), what="run", defaults=_config_dict(TrainKeypointsConfig(cfg.data, cfg.out)))
     model = KeypointNet(net_cfg, pretrained=cfg.pretrained).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, float("inf")

@@ -342,7 +342,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
     ks, parts = model.cfg.keypoint_set, list(model.cfg.part_names)
     run = RunFolder(cfg.out)
     mine = _config_dict(cfg)
-    run.claim(mine, may_change=("rounds", "steps_per_round"), what="self-training run")
+    run.claim(mine, may_change=("rounds", "steps_per_round"), what="self-training run", defaults=_config_dict(PseudoLabelConfig(cfg.episodes, cfg.out)))
     size = network_input_size(model, episodes[0].intrinsics.width, episodes[0].intrinsics.height)
     source = None
     if cfg.source and cfg.source_fraction > 0:

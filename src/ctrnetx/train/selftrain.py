@@ -277,7 +277,7 @@ def selftrain(cfg: SelfTrainConfig, progress: bool = True) -> dict:
         if with_truth:
             raise InputError(f"{with_truth[0]} has ground_truth.json: its masks/ are the true silhouettes, which self-training must not read; use --masks episode-ground-truth to run that oracle experiment on purpose")
     run = RunFolder(cfg.out)
-    run.claim({**asdict(cfg), "episodes": [os.path.abspath(p) for p in cfg.episodes]}, may_change=("steps",), what="self-training run")
+    run.claim({**asdict(cfg), "episodes": [os.path.abspath(p) for p in cfg.episodes]}, may_change=("steps",), what="self-training run", defaults=asdict(SelfTrainConfig(cfg.episodes, cfg.out)))
     resuming = run.has_checkpoint()
     states = _prepare_states(teacher, episodes, robot, progress, refine=cfg.refine_first and not resuming, min_iou=cfg.min_refined_iou, mask_source=cfg.mask_source)
     usable = [i for i, s in enumerate(states) if s is not None]
