@@ -205,3 +205,45 @@ def test_supersampled_render_matches_the_plain_one_with_soft_outlines(panda):
     assert (out.rgb[cov == 0] == 37).all()
     assert (out.rgb[cov == 1] == fine.rgb[cov == 1]).all()
     assert np.isinf(fine.depth[cov == 0]).all() and np.isfinite(fine.depth[fine.seg >= 0]).all()
+
+
+def _sphere(n_lat: int = 24, n_lon: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """A closed UV sphere of radius 0.1: shared vertices, outward triangles."""
+    lat = np.linspace(0, np.pi, n_lat + 1)[1:-1]
+    lon = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
+    ring = np.stack([np.outer(np.sin(lat), np.cos(lon)), np.outer(np.sin(lat), np.sin(lon)), np.repeat(np.cos(lat)[:, None], n_lon, 1)], -1).reshape(-1, 3)
+    v = 0.1 * np.vstack([[0, 0, 1], ring, [0, 0, -1]])
+    idx = lambda i, j: 1 + i * n_lon + j % n_lon  # noqa: E731
+    f = [[0, idx(0, j), idx(0, j + 1)] for j in range(n_lon)]
+    for i in range(n_lat - 2):
+        for j in range(n_lon):
+            f += [[idx(i, j), idx(i + 1, j), idx(i + 1, j + 1)], [idx(i, j), idx(i + 1, j + 1), idx(i, j + 1)]]
+    last = len(v) - 1
+    f += [[last, idx(n_lat - 2, j + 1), idx(n_lat - 2, j)] for j in range(n_lon)]
+    return v, np.asarray(f)
+
+
+def _area(v: np.ndarray, f: np.ndarray) -> float:
+    t = v[f]
+    return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
+
+
+def test_a_mesh_stored_triangle_by_triangle_keeps_its_surface_when_simplified(tmp_path):
+    """Exports that repeat each vertex for every face (a triangle soup) are welded before the
+    simplification: the simplified mesh still covers the sphere, where simplifying the soup as it
+    is would leave a tenth of the surface."""
+    from ctrnetx.render.mesh_cache import decimate_obj, weld_vertices
+    from ctrnetx.robot.mesh import load_mesh
+
+    v, f = _sphere()
+    soup_v = v[f].reshape(-1, 3)
+    soup_f = np.arange(len(soup_v)).reshape(-1, 3)
+    welded_v, welded_f = weld_vertices(soup_v, soup_f)
+    assert len(welded_v) == len(v) and len(welded_f) == len(f)
+    assert weld_vertices(v, f)[0] is v  # nothing to merge: unchanged
+    src = tmp_path / "soup.obj"
+    src.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in soup_v) + "".join(f"f {a} {b} {c}\n" for a, b, c in soup_f + 1))
+    written = decimate_obj(str(src), str(tmp_path / "small.obj"), max_faces=len(f) // 10)
+    assert written <= len(f) // 5
+    sv, sf = load_mesh(str(tmp_path / "small.obj"))
+    assert _area(sv, sf) > 0.9 * _area(v, f)

@@ -19,7 +19,7 @@ import numpy as np
 from ctrnetx.robot.urdf import resolve_mesh_path
 
 
-_FORMAT = "2"  # bump when the written meshes change, so old caches are not reused (2: vertex normals)
+_FORMAT = "3"  # bump when the written meshes change, so old caches are not reused (2: vertex normals, 3: welding)
 
 
 def _parse_obj_groups(path: str):
@@ -67,6 +67,25 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.where(length > 1e-12, n / np.maximum(length, 1e-12), np.array([0.0, 0.0, 1.0]))
 
 
+def weld_vertices(vertices: np.ndarray, faces: np.ndarray, decimals: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices at the same position (coordinates rounded to `decimals`, 1 um for meshes in
+    metres): `vertices (V', 3)` in the order of their first use, `faces (F', 3)` re-indexed, with
+    faces that collapse to a line or a point dropped. A mesh without duplicates comes back as it was.
+
+    Meshes exported triangle by triangle (many DAE and STL conversions) repeat each vertex for every
+    face around it; simplifying such a triangle soup removes whole faces instead of collapsing
+    edges, which leaves holes in the rendered robot."""
+    _, first, inverse = np.unique(np.round(vertices, decimals), axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(vertices):
+        return vertices, faces
+    order = np.argsort(first)
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    new_faces = rank[inverse.reshape(-1)][faces]
+    keep = (new_faces[:, 0] != new_faces[:, 1]) & (new_faces[:, 1] != new_faces[:, 2]) & (new_faces[:, 0] != new_faces[:, 2])
+    return vertices[first[order]], new_faces[keep]
+
+
 def decimate_obj(src: str, dst: str, max_faces: int) -> int:
     """Write a simplified copy of OBJ `src` to `dst` (same folder layout for its .mtl); returns faces written."""
     import fast_simplification
@@ -85,7 +104,8 @@ def decimate_obj(src: str, dst: str, max_faces: int) -> int:
         gv, gf = V[used], remap[fv]
         if keep < 1.0 and len(gf) > 50:
             target = max(12, int(len(gf) * keep))
-            nv, nf = fast_simplification.simplify(gv.astype(np.float32), gf.astype(np.int32), target_reduction=1.0 - target / len(gf))
+            wv, wf = weld_vertices(gv, gf)
+            nv, nf = fast_simplification.simplify(wv.astype(np.float32), wf.astype(np.int32), target_reduction=max(0.0, 1.0 - target / max(len(wf), 1)))
             nv, nf = np.asarray(nv, dtype=np.float64), np.asarray(nf, dtype=np.int64)
         else:
             nv, nf = gv, gf
