@@ -241,6 +241,9 @@ def test_a_mesh_stored_triangle_by_triangle_keeps_its_surface_when_simplified(tm
     welded_v, welded_f = weld_vertices(soup_v, soup_f)
     assert len(welded_v) == len(v) and len(welded_f) == len(f)
     assert weld_vertices(v, f)[0] is v  # nothing to merge: unchanged
+    seam_v = np.vstack([v, v[:2]])  # two repeats along a seam: left as they are
+    seam_f = np.vstack([f, [[len(v), len(v) + 1, 5]]])
+    assert weld_vertices(seam_v, seam_f)[0] is seam_v
     src = tmp_path / "soup.obj"
     src.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in soup_v) + "".join(f"f {a} {b} {c}\n" for a, b, c in soup_f + 1))
     written = decimate_obj(str(src), str(tmp_path / "small.obj"), max_faces=len(f) // 10)

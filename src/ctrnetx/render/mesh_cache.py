@@ -19,7 +19,7 @@ import numpy as np
 from ctrnetx.robot.urdf import resolve_mesh_path
 
 
-_FORMAT = "3"  # bump when the written meshes change, so old caches are not reused (2: vertex normals, 3: welding)
+_FORMAT = "4"  # bump when the written meshes change, so old caches are not reused (2: vertex normals, 4: triangle soups welded)
 
 
 def _parse_obj_groups(path: str):
@@ -67,16 +67,19 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.where(length > 1e-12, n / np.maximum(length, 1e-12), np.array([0.0, 0.0, 1.0]))
 
 
-def weld_vertices(vertices: np.ndarray, faces: np.ndarray, decimals: int = 6) -> tuple[np.ndarray, np.ndarray]:
+def weld_vertices(vertices: np.ndarray, faces: np.ndarray, decimals: int = 6, min_share: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Merge vertices at the same position (coordinates rounded to `decimals`, 1 um for meshes in
-    metres): `vertices (V', 3)` in the order of their first use, `faces (F', 3)` re-indexed, with
-    faces that collapse to a line or a point dropped. A mesh without duplicates comes back as it was.
+    metres) when at least `min_share` of them repeat another's: `vertices (V', 3)` in the order of
+    their first use, `faces (F', 3)` re-indexed, with faces that collapse to a line or a point
+    dropped. Otherwise the mesh comes back as it was.
 
     Meshes exported triangle by triangle (many DAE and STL conversions) repeat each vertex for every
-    face around it; simplifying such a triangle soup removes whole faces instead of collapsing
-    edges, which leaves holes in the rendered robot."""
+    face around it (about 80 % of the vertices are repeats); simplifying such a triangle soup
+    removes whole faces instead of collapsing edges, which leaves holes in the rendered robot. A
+    few repeats along a seam (texture or normal seams of a mesh made as one surface) do no such
+    harm, and such meshes are left as they are."""
     _, first, inverse = np.unique(np.round(vertices, decimals), axis=0, return_index=True, return_inverse=True)
-    if len(first) == len(vertices):
+    if len(vertices) - len(first) < min_share * len(vertices):
         return vertices, faces
     order = np.argsort(first)
     rank = np.empty(len(order), dtype=np.int64)
