@@ -22,11 +22,10 @@ import os
 import re
 import shutil
 import sys
+from importlib import resources
 
 import numpy as np
 import yaml
-
-from importlib import resources
 
 from ctrnetx.robot.spec import PYBULLET_DATA_PREFIX
 
