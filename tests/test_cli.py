@@ -290,5 +290,6 @@ def test_an_adapted_calibration_reports_at_least_the_starting_models_uncertainty
     unc = start.summary["uncertainty"]
     assert floored.sigma_floor_translation_m == unc["sigma_translation_m"] > 0  # the starting model's batch 1-sigma
     assert floored.sigma_floor_rotation_deg == unc["sigma_rotation_deg"] > 0
-    assert floored.mode == "single" and cfg.sigma_floor_translation_m == 0.0  # the rest as given
+    assert np.allclose(np.reshape(floored.sigma_reference_pose, (4, 4)), start.T_cam_base)  # the pose the adapted model learns from
+    assert floored.mode == "single" and cfg.sigma_floor_translation_m == 0.0 and cfg.sigma_reference_pose is None  # the rest as given
     assert "the floor of the adapted one's" in capsys.readouterr().out

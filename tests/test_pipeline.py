@@ -262,6 +262,28 @@ def test_a_sigma_floor_raises_the_reported_uncertainty_and_the_verdict_follows(e
     assert np.allclose(floored.T_cam_base, plain.T_cam_base)  # the pose itself does not move
 
 
+def test_a_pose_that_moved_from_its_reference_reports_at_least_the_move(episode_dir, panda):
+    """After `calibrate --adapt` the reported 1-sigma is at least the starting model's plus how far
+    the adapted pose moved from the starting model's pose, which the adapted keypoints were learnt from."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, _ = _oracle(ep, load_ground_truth(episode_dir), panda, 0.3, 0.0)
+    cfg = CalibrationConfig(bootstrap=30, outline=False)
+    plain = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    same = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, dataclasses.replace(cfg, sigma_reference_pose=tuple(plain.T_cam_base.reshape(-1))))
+    assert same.summary["uncertainty"]["moved_from_reference_m"] < 1e-6
+    assert same.summary["uncertainty"]["sigma_translation_m"] == plain.summary["uncertainty"]["sigma_translation_m"]
+    assert same.summary["verdict"]["label"] == plain.summary["verdict"]["label"] == "good"
+    ref = plain.T_cam_base.copy()
+    ref[:3, 3] += np.array([0.024, 0.0, 0.018])  # 30 mm away, rotation the same
+    moved = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, dataclasses.replace(cfg, sigma_floor_translation_m=0.01, sigma_reference_pose=tuple(ref.reshape(-1))))
+    u = moved.summary["uncertainty"]
+    assert abs(u["moved_from_reference_m"] - 0.03) < 1e-9 and u["moved_from_reference_deg"] < 1e-6
+    assert abs(u["sigma_translation_m"] - 0.04) < 1e-9 and u["sigma_source"] == "moved"  # the floor (10 mm) plus the move
+    reasons = moved.summary["verdict"]["reasons"]
+    assert moved.summary["verdict"]["label"] == "usable" and any("the pose moved 30 mm / 0.0 deg from the one the keypoint model was adapted to" in r for r in reasons), reasons
+    assert np.allclose(moved.T_cam_base, plain.T_cam_base)  # the pose itself does not move
+
+
 def test_zoom_window_frames_a_small_robot_and_leaves_cut_off_or_large_ones():
     """`robot_box` reads the mask at heatmap resolution into image pixels; `zoom_window` crops a
     small, whole robot at the image's aspect ratio with the box at `target` of the crop, inside

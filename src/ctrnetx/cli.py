@@ -165,8 +165,9 @@ def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int
 
 def _with_starting_sigma(episode: Path, model_path: str | None, cfg):
     """`cfg` with its batch 1-sigma floor at the starting model's batch 1-sigma for the episode
-    (`CalibrationConfig.sigma_floor_*`): the adapted model's keypoints agree with the pose they
-    were learnt from by construction, so only the starting model's evidence measures its error."""
+    (`CalibrationConfig.sigma_floor_*`) and at how far the adapted pose moves from the starting
+    model's (`sigma_reference_pose`): the adapted model's keypoints agree with the pose they were
+    learnt from by construction, so only the starting model's evidence measures its error."""
     import dataclasses
 
     from ctrnetx.data.episode import load_episode, robot_ref_of
@@ -181,7 +182,8 @@ def _with_starting_sigma(episode: Path, model_path: str | None, cfg):
     if cal.T_cam_base is None or "sigma_translation_m" not in unc:
         return cfg
     typer.echo(f"the starting model's batch 1-sigma for this episode, the floor of the adapted one's: {1000 * unc['sigma_translation_m']:.1f} mm / {unc['sigma_rotation_deg']:.2f} deg")
-    return dataclasses.replace(cfg, sigma_floor_translation_m=unc["sigma_translation_m"], sigma_floor_rotation_deg=unc["sigma_rotation_deg"])
+    return dataclasses.replace(cfg, sigma_floor_translation_m=unc["sigma_translation_m"], sigma_floor_rotation_deg=unc["sigma_rotation_deg"],
+                               sigma_reference_pose=tuple(float(v) for v in cal.T_cam_base.reshape(-1)))
 
 
 def _print_calibration(res: dict) -> None:
@@ -229,7 +231,8 @@ def _print_calibration(res: dict) -> None:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")
     if "sigma_translation_m" in unc:
-        source = {"outline": "outline fit, frame and link bootstraps", "floor": "the starting model's, which the adapted model learnt from"}.get(unc.get("sigma_source"), "frame and keypoint bootstraps, keypoint shrink")
+        source = {"outline": "outline fit, frame and link bootstraps", "floor": "the starting model's, which the adapted model learnt from",
+                  "moved": "the starting model's plus how far the pose moved from the starting model's pose, which the adapted model learnt from"}.get(unc.get("sigma_source"), "frame and keypoint bootstraps, keypoint shrink")
         typer.echo(f"uncertainty (1 sigma): translation {unc['sigma_translation_m'] * 1000:.1f} mm, rotation {unc['sigma_rotation_deg']:.2f} deg "
                    f"({source}; keypoint pixel noise alone: {unc['std_translation_m'] * 1000:.1f} mm)")
     if "verdict" in res:

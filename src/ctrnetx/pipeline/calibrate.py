@@ -126,6 +126,14 @@ class CalibrationConfig:
     # 9.9 mm error)
     sigma_floor_translation_m: float = 0.0
     sigma_floor_rotation_deg: float = 0.0
+    # batch mode: a pose the evidence was derived from (T_cam_base, 16 floats, row-major, m). The
+    # reported 1-sigma is at least the floor above plus how far the result moved from it
+    # (translation m, rotation deg): `calibrate --adapt` sets the starting model's pose, which the
+    # adapted model learnt from, so a move away from it is error that the adapted keypoints,
+    # agreeing with each other, cannot see. The two add, not in quadrature: on held-out
+    # syn_shift/2 the adapted pose moved 28 mm straight on along the start's own 23 mm error (to
+    # 51 mm), with the adapted keypoints reporting 13.5 mm
+    sigma_reference_pose: tuple[float, ...] | None = None
 
 
 @dataclass
@@ -382,6 +390,17 @@ def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: in
     return out
 
 
+def pose_move(T: np.ndarray, reference: tuple[float, ...] | None) -> tuple[float, float] | None:
+    """How far pose `T` (4x4, m) lies from `reference` (16 floats, row-major; None: no reference):
+    (translation distance m, rotation angle deg)."""
+    if reference is None:
+        return None
+    R = np.asarray(reference, dtype=np.float64).reshape(4, 4)
+    dt = float(np.linalg.norm(T[:3, 3] - R[:3, 3]))
+    cos = (np.trace(R[:3, :3].T @ T[:3, :3]) - 1.0) / 2.0
+    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
 def apply_sigma_floor(unc: dict, translation_m: float, rotation_deg: float) -> None:
     """Raise the reported 1-sigma in `unc` (an `uncertainty` dict) to at least the floor, keeping
     the figures the evidence gave as `evidence_sigma_*`; nothing when both floors are 0."""
@@ -411,6 +430,9 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     elif t > cfg.verdict_good_m or r > cfg.verdict_good_deg:
         label = "usable"
         reasons.append(f"1-sigma {1000 * t:.0f} mm / {r:.1f} deg (good below {1000 * cfg.verdict_good_m:.0f} mm and {cfg.verdict_good_deg:g} deg)")
+    if reasons and unc.get("sigma_source") == "moved":
+        reasons.append(f"the pose moved {1000 * unc['moved_from_reference_m']:.0f} mm / {unc['moved_from_reference_deg']:.1f} deg from the one the keypoint model was adapted to, "
+                       "which the adapted keypoints cannot see")
     if share < cfg.verdict_min_frame_share:
         label = "doubtful"
         reasons.append(f"only {summary['frames_used']} of {summary['frames_total']} frames have keypoints the estimate agrees with")
@@ -428,6 +450,8 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
             evidence += f" and the robot's outline in {outline['frames']} joint configurations"
         if unc.get("sigma_source") == "floor":
             evidence = "the pose the keypoint model was adapted to (its keypoints agree with it by construction)"
+        if unc.get("sigma_source") == "moved":
+            evidence = f"the starting model's 1-sigma plus how far the pose moved from the one the keypoint model was adapted to ({1000 * unc['moved_from_reference_m']:.0f} mm, {unc['moved_from_reference_deg']:.1f} deg)"
         reasons.append(f"1-sigma {1000 * t:.0f} mm / {r:.1f} deg from {evidence}")
     return {"label": label, "reasons": reasons}
 
@@ -614,7 +638,14 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["frames_used"] = int(used.any(1).sum())
     summary["keypoints_used"] = int(used.sum())
     if cfg.mode == "batch" and T_final is not None:
-        apply_sigma_floor(summary["uncertainty"], cfg.sigma_floor_translation_m, cfg.sigma_floor_rotation_deg)
+        floor_t, floor_r = cfg.sigma_floor_translation_m, cfg.sigma_floor_rotation_deg
+        moved = pose_move(T_final, cfg.sigma_reference_pose)
+        if moved is not None:
+            summary["uncertainty"]["moved_from_reference_m"], summary["uncertainty"]["moved_from_reference_deg"] = moved
+            floor_t, floor_r = floor_t + moved[0], floor_r + moved[1]  # the move may continue the start's own error
+        apply_sigma_floor(summary["uncertainty"], floor_t, floor_r)
+        if moved is not None and summary["uncertainty"].get("sigma_source") == "floor" and (moved[0] > 0 or moved[1] > 0):
+            summary["uncertainty"]["sigma_source"] = "moved"
         summary["verdict"] = verdict(summary, cfg)
     summary["settings"] = asdict(cfg)
     summary["keypoint_set"] = kps.name
