@@ -20,7 +20,7 @@ from tqdm import tqdm
 from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
 from ctrnetx.data.io import read_image, write_json
 from ctrnetx.errors import InputError
-from ctrnetx.eval.metrics import add_error
+from ctrnetx.eval.metrics import add_error, pose_errors
 from ctrnetx.geometry.intrinsics import in_image, project_with_depth
 from ctrnetx.geometry.pnp import PnPResult, refine_weighted, solve_pnp
 from ctrnetx.models.keypoint_net import KeypointNet
@@ -390,17 +390,6 @@ def uncertainty(result: PnPResult, T, kp3d, uv, conf, used, K, dist, samples: in
     return out
 
 
-def pose_move(T: np.ndarray, reference: tuple[float, ...] | None) -> tuple[float, float] | None:
-    """How far pose `T` (4x4, m) lies from `reference` (16 floats, row-major; None: no reference):
-    (translation distance m, rotation angle deg)."""
-    if reference is None:
-        return None
-    R = np.asarray(reference, dtype=np.float64).reshape(4, 4)
-    dt = float(np.linalg.norm(T[:3, 3] - R[:3, 3]))
-    cos = (np.trace(R[:3, :3].T @ T[:3, :3]) - 1.0) / 2.0
-    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-
-
 def apply_sigma_floor(unc: dict, translation_m: float, rotation_deg: float) -> None:
     """Raise the reported 1-sigma in `unc` (an `uncertainty` dict) to at least the floor, keeping
     the figures the evidence gave as `evidence_sigma_*`; nothing when both floors are 0."""
@@ -638,14 +627,14 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["frames_used"] = int(used.any(1).sum())
     summary["keypoints_used"] = int(used.sum())
     if cfg.mode == "batch" and T_final is not None:
-        floor_t, floor_r = cfg.sigma_floor_translation_m, cfg.sigma_floor_rotation_deg
-        moved = pose_move(T_final, cfg.sigma_reference_pose)
-        if moved is not None:
-            summary["uncertainty"]["moved_from_reference_m"], summary["uncertainty"]["moved_from_reference_deg"] = moved
-            floor_t, floor_r = floor_t + moved[0], floor_r + moved[1]  # the move may continue the start's own error
-        apply_sigma_floor(summary["uncertainty"], floor_t, floor_r)
-        if moved is not None and summary["uncertainty"].get("sigma_source") == "floor" and (moved[0] > 0 or moved[1] > 0):
-            summary["uncertainty"]["sigma_source"] = "moved"
+        unc, floor_t, floor_r = summary["uncertainty"], cfg.sigma_floor_translation_m, cfg.sigma_floor_rotation_deg
+        if cfg.sigma_reference_pose is not None:
+            moved = pose_errors(T_final, np.asarray(cfg.sigma_reference_pose, dtype=np.float64).reshape(4, 4))
+            unc["moved_from_reference_m"], unc["moved_from_reference_deg"] = moved["translation_m"], moved["rotation_deg"]
+            floor_t, floor_r = floor_t + moved["translation_m"], floor_r + moved["rotation_deg"]  # the move may continue the start's own error
+        apply_sigma_floor(unc, floor_t, floor_r)
+        if cfg.sigma_reference_pose is not None and unc.get("sigma_source") == "floor":
+            unc["sigma_source"] = "moved"
         summary["verdict"] = verdict(summary, cfg)
     summary["settings"] = asdict(cfg)
     summary["keypoint_set"] = kps.name
