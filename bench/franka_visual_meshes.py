@@ -118,8 +118,8 @@ def main() -> None:
     urdf_ref = spec["urdf"]
     import pybullet_data
 
-    src_dir = os.path.dirname(os.path.join(pybullet_data.getDataPath(), urdf_ref[len(PYBULLET_DATA_PREFIX) :]))
     src_urdf = os.path.join(pybullet_data.getDataPath(), urdf_ref[len(PYBULLET_DATA_PREFIX) :])
+    src_dir = os.path.dirname(src_urdf)
     os.makedirs(args.out, exist_ok=True)
     shutil.copytree(os.path.join(src_dir, "meshes"), os.path.join(args.out, "meshes"), dirs_exist_ok=True)
     with open(src_urdf) as f:
