@@ -293,3 +293,19 @@ def test_an_adapted_calibration_reports_at_least_the_starting_models_uncertainty
     assert np.allclose(np.reshape(floored.sigma_reference_pose, (4, 4)), start.T_cam_base)  # the pose the adapted model learns from
     assert floored.mode == "single" and cfg.sigma_floor_translation_m == 0.0 and cfg.sigma_reference_pose is None  # the rest as given
     assert "the floor of the adapted one's" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("start, words", [
+    ({"start": "depth x0.8", "depth_scale": 0.8}, "with its depth x0.8"),
+    ({"start": "turned -4 deg about camera y", "rotation_deg": -4.0, "axis": "y"}, "turned -4 deg about the camera's y axis"),
+])
+def test_the_console_names_whichever_outline_start_won(start, words, capsys):
+    from ctrnetx.cli import _print_calibration
+
+    first = {"start": "keypoints", "depth_scale": 1.0, "edge_share": 0.90, "keypoint_agreement": 0.63, "chosen": False}
+    won = {**start, "edge_share": 0.93, "keypoint_agreement": 0.64, "chosen": True}
+    outline = {"starts": [first, won], "kept": True, "edge_share_before": 0.9, "edge_share_after": 0.95, "frames": 37, "moved_translation_m": 0.02, "moved_rotation_deg": 1.0, "seconds": 3.0}
+    _print_calibration({"T_cam_base": np.eye(4).tolist(), "frames_used": 10, "frames_total": 10, "keypoints_used": 100, "reprojection_error_px": {"mean": 1.0}, "outline": outline})
+    out = capsys.readouterr().out
+    assert f"started from the keypoint estimate {words}" in out
+    assert "93 % of its outline on edges vs 90 %" in out

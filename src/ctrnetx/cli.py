@@ -186,6 +186,15 @@ def _with_starting_sigma(episode: Path, model_path: str | None, cfg):
                                sigma_reference_pose=tuple(float(v) for v in cal.T_cam_base.reshape(-1)))
 
 
+def _start_words(start: dict) -> str:
+    """How an outline start (`outline.start_poses`) differs from the keypoint estimate, in words."""
+    if "depth_scale" in start:
+        return f"with its depth x{start['depth_scale']:g}"
+    if "rotation_deg" in start:
+        return f"turned {start['rotation_deg']:+g} deg about the camera's {start['axis']} axis"
+    return f"({start['start']})"
+
+
 def _print_calibration(res: dict) -> None:
     T = res["T_cam_base"]
     typer.echo("T_cam_base =")
@@ -205,9 +214,9 @@ def _print_calibration(res: dict) -> None:
     if "outline" in res:
         o = res["outline"]
         chosen = next((r for r in o.get("starts", []) if r["chosen"]), None)
-        if chosen is not None and chosen["depth_scale"] != 1.0:
+        if chosen is not None and chosen is not o["starts"][0]:
             ref = o["starts"][0]
-            typer.echo(f"outline: started from the keypoint estimate with its depth x{chosen['depth_scale']:g} (briefly aligned, {100 * chosen['edge_share']:.0f} % of its outline on edges vs {100 * ref['edge_share']:.0f} %, "
+            typer.echo(f"outline: started from the keypoint estimate {_start_words(chosen)} (briefly aligned, {100 * chosen['edge_share']:.0f} % of its outline on edges vs {100 * ref['edge_share']:.0f} %, "
                        f"keypoint agreement {100 * chosen['keypoint_agreement']:.0f} % vs {100 * ref['keypoint_agreement']:.0f} %)")
         if o["kept"]:
             typer.echo(f"outline: {100 * o['edge_share_before']:.0f} % -> {100 * o['edge_share_after']:.0f} % of the rendered outline on image edges in {o['frames']} configurations; "
