@@ -2,7 +2,12 @@
 a 300-frame episode at 320x240 (detection + visibility + batch PnP + outline alignment, without
 overlays), and the same without the outline alignment.
 
-    python bench/calibrate_speed.py [--model M] [--frames 300]
+    python bench/calibrate_speed.py [--model M] [--frames 300] [--seed 4] [--episode DIR]
+
+The episode is synthetic (seed 4 of the `episode` regime shows the whole robot in every frame;
+seed 3, used before, shows none of it, so it timed the search for a missing robot instead), or
+`--episode DIR`, an episode of yours. Single-frame latency is timed on the episode's first frame,
+with single mode's per-frame outline fit (its default) and without it.
 """
 
 import argparse
@@ -24,26 +29,33 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default=None)
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=4)
+    ap.add_argument("--episode", default=None, help="time this episode instead of a synthetic one")
     args = ap.parse_args()
     torch.set_num_threads(2)
     tmp = tempfile.mkdtemp(prefix="ctrnetx-bench-")
     try:
-        generate(SynthJob(tmp, 1, seed=3, workers=2), config_from_options("episode", 320, 240, args.frames), progress=False)
-        ep_dir = os.path.join(tmp, "episodes", "episode_00000")
+        if args.episode:
+            ep_dir = args.episode
+        else:
+            generate(SynthJob(tmp, 1, seed=args.seed, workers=2), config_from_options("episode", 320, 240, args.frames), progress=False)
+            ep_dir = os.path.join(tmp, "episodes", "episode_00000")
         robot = load_robot("panda")
         ep = load_episode(ep_dir, robot.joint_names)
         model = load_model(args.model)
         one = load_episode(ep_dir, robot.joint_names)
         one.image_names, one.joints = one.image_names[:1], one.joints[:1]
-        cfg1 = CalibrationConfig(mode="single", batch_size=1, bootstrap=0)
-        calibrate(one, robot, model, cfg1, progress=False)
-        lat = []
-        for _ in range(10):
-            t0 = time.perf_counter()
+        for outline in (True, False):
+            cfg1 = CalibrationConfig(mode="single", batch_size=1, bootstrap=0, outline=outline)
             calibrate(one, robot, model, cfg1, progress=False)
-            lat.append(time.perf_counter() - t0)
-        lat.sort()
-        print(f"single-frame latency (read, detect, visibility, PnP): median {1000 * lat[len(lat) // 2]:.1f} ms")
+            lat = []
+            for _ in range(10):
+                t0 = time.perf_counter()
+                cal = calibrate(one, robot, model, cfg1, progress=False)
+                lat.append(time.perf_counter() - t0)
+            lat.sort()
+            print(f"single-frame latency (read, detect, visibility, PnP{', outline fit' if outline else ''}): median {1000 * lat[len(lat) // 2]:.1f} ms, "
+                  f"{cal.summary['keypoints_used']} keypoints used")
         for outline in (True, False):
             t0 = time.perf_counter()
             cal = calibrate(ep, robot, model, CalibrationConfig(mode="batch", bootstrap=30, outline=outline), progress=False)
