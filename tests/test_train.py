@@ -43,6 +43,25 @@ def test_resumed_training_matches_an_uninterrupted_run(frames, tmp_path):
         train_keypoints(TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "resumed", 4).__dict__, "lr": 1e-4}), progress=False)
 
 
+def test_a_frozen_backbone_keeps_its_weights_and_statistics_while_the_heads_learn(frames, tmp_path):
+    from ctrnetx.models.store import load_model
+
+    first = _cfg(frames, tmp_path / "first", 2)
+    train_keypoints(first, progress=False)
+    start = tmp_path / "first" / "model.safetensors"
+    frozen = TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "frozen", 3).__dict__, "init": str(start), "freeze_backbone": True})
+    train_keypoints(frozen, progress=False)
+    a, b = load_file(str(start)), load_file(str(tmp_path / "frozen" / "model.safetensors"))
+    backbone = [k for k in a if k.startswith("backbone.")]
+    assert any(k.endswith("running_mean") for k in backbone)  # BatchNorm statistics are among them
+    for k in backbone:
+        assert torch.equal(a[k], b[k]), k
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("heatmap_head."))
+    assert load_model(str(tmp_path / "frozen" / "model.safetensors")).cfg.keypoint_names == load_model(str(start)).cfg.keypoint_names
+    with pytest.raises(InputError, match="--freeze-backbone"):
+        train_keypoints(TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "random", 2).__dict__, "freeze_backbone": True}), progress=False)
+
+
 def test_run_folder_keeps_the_rng_state_and_checks_settings(tmp_path):
     run = RunFolder(str(tmp_path / "run"))
     run.claim({"a": 1, "steps": 10, "sizes": (3, 4)}, may_change=("steps",))

@@ -58,6 +58,9 @@ class TrainKeypointsConfig:
     checkpoint_every: int = 100
     pretrained: bool = True
     init: str | None = None  # start from this model's weights (keypoints matched by name)
+    # train the decoder and heads only: the backbone's weights and BatchNorm statistics stay as
+    # initialised (for continuing a model on new renders without moving its image features)
+    freeze_backbone: bool = False
     bf16: bool = False  # bf16 autocast; measured slower than fp32 for depthwise convolutions on AVX2 CPUs
     loader_workers: int = 1
     seed: int = 0
@@ -67,6 +70,14 @@ class TrainKeypointsConfig:
 def collate_frames(batch: list[dict]) -> dict:
     """Stack `FrameDataset`-style items into one batch (a dict of tensors with a leading batch axis)."""
     return {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
+
+
+def _train_mode(model: KeypointNet) -> None:
+    """Training mode, except a frozen backbone (no parameter with a gradient), which keeps its
+    BatchNorm statistics."""
+    model.train()
+    if not any(p.requires_grad for p in model.backbone.parameters()):
+        model.backbone.eval()
 
 
 def keypoint_loss(out, batch: dict, codec: HeatmapCodec, cfg: TrainKeypointsConfig) -> tuple[torch.Tensor, dict]:
@@ -107,7 +118,7 @@ def validate(model: KeypointNet, loader, codec: HeatmapCodec) -> dict:
         union += (mt | mp).sum().item()
         part_ok += ((out.part_logits > 0).float() == batch["parts"]).float().sum().item()
         part_n += batch["parts"].numel()
-    model.train()
+    _train_mode(model)
     res = {}
     for m, lst in errs.items():
         e = torch.cat(lst) if lst else torch.zeros(0)
@@ -164,7 +175,12 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
     run = RunFolder(cfg.out)
     run.claim(_config_dict(cfg), may_change=("steps",), what="run", defaults=_config_dict(TrainKeypointsConfig(cfg.data, cfg.out)))
     model = KeypointNet(net_cfg, pretrained=cfg.pretrained).to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.freeze_backbone:
+        if not (cfg.init or cfg.pretrained):
+            raise InputError("--freeze-backbone keeps the backbone as initialised: give --init MODEL or leave out --random-init")
+        for p in model.backbone.parameters():
+            p.requires_grad_(False)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, float("inf")
     if cfg.init and not run.has_checkpoint():
         copied = init_from_model(model, load_model(cfg.init))
@@ -181,7 +197,7 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
     bar = tqdm(total=cfg.steps, initial=step, desc="train keypoints", unit="step", disable=not progress)
     last_val: dict = {}
     t0 = time.time()
-    model.train()
+    _train_mode(model)
     while step < cfg.steps:
         train_ds.epoch = step // max(1, len(train_ds) // cfg.batch_size)
         gen = torch.Generator().manual_seed(cfg.seed * 1000 + train_ds.epoch)
