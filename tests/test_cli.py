@@ -309,3 +309,13 @@ def test_the_console_names_whichever_outline_start_won(start, words, capsys):
     out = capsys.readouterr().out
     assert f"started from the keypoint estimate {words}" in out
     assert "93 % of its outline on edges vs 90 %" in out
+
+
+def test_many_doubtful_frames_suggest_adapting_the_model():
+    from ctrnetx.cli import ADAPT_HINT_DOUBTFUL_SHARE, _adapt_hint
+
+    assert _adapt_hint({"frame_verdicts": {"usable": 70, "doubtful": 30}}).startswith("hint: 30 of 100 frame poses are doubtful; --adapt")
+    few = int(100 * ADAPT_HINT_DOUBTFUL_SHARE) - 1
+    assert _adapt_hint({"frame_verdicts": {"usable": 100 - few, "doubtful": few}}) is None
+    assert _adapt_hint({"frame_verdicts": {"usable": 0, "doubtful": 0}}) is None
+    assert _adapt_hint({"verdict": {"label": "doubtful"}}) is None  # batch mode: --adapt gains little there

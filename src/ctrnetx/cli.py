@@ -116,6 +116,9 @@ def calibrate_cmd(
             model_path = adapted
     res = calibrate_episode(str(episode), str(out), model_path, cfg, overlays=overlays, video=video)
     _print_calibration(res)
+    hint = None if adapt else _adapt_hint(res)
+    if hint:
+        typer.echo(hint)
     if res.get("replaced_earlier_files"):
         typer.echo(f"{out} held an earlier calibration: its {res['replaced_earlier_files']} file(s) (calibration.json, overlays, video) were replaced")
     typer.echo(f"wrote {out / 'calibration.json'}")
@@ -184,6 +187,23 @@ def _with_starting_sigma(episode: Path, model_path: str | None, cfg):
     typer.echo(f"the starting model's batch 1-sigma for this episode, the floor of the adapted one's: {1000 * unc['sigma_translation_m']:.1f} mm / {unc['sigma_rotation_deg']:.2f} deg")
     return dataclasses.replace(cfg, sigma_floor_translation_m=unc["sigma_translation_m"], sigma_floor_rotation_deg=unc["sigma_rotation_deg"],
                                sigma_reference_pose=tuple(float(v) for v in cal.T_cam_base.reshape(-1)))
+
+
+# single mode: suggest `--adapt` when at least this share of the frame poses is doubtful
+ADAPT_HINT_DOUBTFUL_SHARE = 0.2
+
+
+def _adapt_hint(res: dict) -> str | None:
+    """A line suggesting `--adapt` for a single-mode result in which many frame poses are
+    doubtful (`ADAPT_HINT_DOUBTFUL_SHARE`), else None."""
+    v = res.get("frame_verdicts")
+    if not v:
+        return None
+    n = v["usable"] + v["doubtful"]
+    if n == 0 or v["doubtful"] / n < ADAPT_HINT_DOUBTFUL_SHARE:
+        return None
+    return (f"hint: {v['doubtful']} of {n} frame poses are doubtful; --adapt first self-trains the keypoint model on this episode's own frames "
+            "(no labels needed, about 20 min for 300 frames on 2 cores), which most helps single frames (README: Adapting the model to your camera)")
 
 
 def _start_words(start: dict) -> str:
