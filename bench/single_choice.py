@@ -19,7 +19,7 @@ from ctrnetx.data.episode import load_episode, robot_ref_of
 from ctrnetx.eval.episode_eval import load_ground_truth
 from ctrnetx.eval.metrics import add_error, auc_add
 from ctrnetx.models.store import load_model
-from ctrnetx.pipeline.calibrate import CalibrationConfig, _frame_candidates, calibrate_from_detections, resolve_config
+from ctrnetx.pipeline.calibrate import CalibrationConfig, _frame_candidates, calibrate_from_detections, outline_pixel_scale, resolve_config
 from ctrnetx.pipeline.outline import OutlineAligner, OutlineConfig, episode_frames, working_view
 from ctrnetx.robot.spec import load_robot
 
@@ -41,11 +41,12 @@ def main() -> None:
         q = torch.as_tensor(ep.joints, dtype=torch.float64)
         dream = robot.keypoints(q, "dream").numpy()
         kps = robot.keypoint_set(model.cfg.keypoint_set)
-        kp3d = robot.keypoints(q, kps.name).numpy()
+        kp3d = robot.keypoints(q, kps.name, shrink=1.0 if cfg.keypoint_shrink is None else float(cfg.keypoint_shrink)).numpy()  # as single mode's
         intr0 = ep.intrinsics
         cands = _frame_candidates(robot, kps, kp3d, det, cal.visibility.keypoint_ok, intr0.K, None, intr0.width, intr0.height,
                                   cal.summary["reprojection_threshold_px"], cfg, [None] * len(ep))
-        ocfg = OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px)
+        view_px = det.view_diagonal(intr0.width, intr0.height, cfg.confidence_threshold)
+        ocfg = OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=outline_pixel_scale(view_px, intr0.width, intr0.height))
         intr, ocfg = working_view(intr0, ocfg)
         if intr is not intr0:
             raise SystemExit(f"{path}: images larger than the outline's working view are not handled here")

@@ -549,11 +549,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     w, h = intr.width, intr.height
     view_px = det.view_diagonal(w, h, cfg.confidence_threshold)  # of the view the network saw (the image, or crops)
     thr = cfg.reprojection_threshold * view_px  # a small robot's detections err in fewer image pixels
-    px_scale = None  # the outline's pixel settings follow that view too (None: the image's)
-    if view_px < np.hypot(w, h):
-        from ctrnetx.pipeline.outline import REFERENCE_WIDTH_PX
-
-        px_scale = view_px / float(np.hypot(w, h)) * w / REFERENCE_WIDTH_PX
+    px_scale = outline_pixel_scale(view_px, w, h)
     shrink = 1.0 if cfg.keypoint_shrink is None else float(cfg.keypoint_shrink)
     kp3d = robot.keypoints(torch.as_tensor(episode.joints, dtype=torch.float64), kps.name, shrink=shrink).numpy()
     thr_parts = part_thresholds if part_thresholds is not None else cfg.part_threshold
@@ -641,6 +637,17 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
     summary["keypoint_names"] = list(kps.names)
     single = cfg.mode == "single"
     return Calibration(T_final, summary, list(episode.image_names), det.uv, det.confidence, vis, used, T_frames if single else None, reasons if single else None, frame_verdicts, frame_sources if single else None)
+
+
+def outline_pixel_scale(view_px: float, width: int, height: int) -> float | None:
+    """The outline's pixel scale (`OutlineConfig.pixel_scale`) when the network saw a view with a
+    diagonal of `view_px` smaller than the `width` x `height` image (crops of a small robot): its
+    pixel settings follow that view. None: the image's own."""
+    if view_px >= np.hypot(width, height):
+        return None
+    from ctrnetx.pipeline.outline import REFERENCE_WIDTH_PX
+
+    return view_px / float(np.hypot(width, height)) * width / REFERENCE_WIDTH_PX
 
 
 def keypoint_agreement(T: np.ndarray, kp3d: np.ndarray, uv: np.ndarray, selected: np.ndarray, K: np.ndarray, dist, radius_px: float) -> float:
