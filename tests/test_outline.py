@@ -357,3 +357,33 @@ def test_a_wide_view_is_aligned_on_downscaled_images_with_the_same_result(episod
     after = episode_errors(T, T_true, panda, ep.joints)
     assert record["image_size"] == [ep.intrinsics.width // 2, ep.intrinsics.height // 2]
     assert record["kept"] and after["add_m"] < 0.3 * before["add_m"] and after["add_m"] < 0.012, (before, after)
+
+
+def test_finer_renders_put_the_outline_on_the_robots_true_boundary(episode_dir, panda):
+    """Against an image whose only edge is the robot's boundary drawn with sub-pixel accuracy (a
+    render 8 times finer, averaged down), the outline samples at the true pose find their edge
+    closer to where they predict it when taken from renders twice as fine as the image."""
+    import cv2
+
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    intr = ep.intrinsics
+    aligner = OutlineAligner(panda, OutlineConfig(ignore_tool=False))
+    try:
+        q = ep.joints[0]
+        aligner.renderer.set_joints(q)
+        seg = aligner.renderer.render(intr.scaled(8), T_true, rgb=False).seg
+        cover = cv2.resize((seg >= 0).astype(np.float32), (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+        image = np.repeat((40 + 180 * cover)[..., None], 3, axis=2).astype(np.uint8)
+        grad = [image_gradient(image, 0.0)]
+        misses = {}
+        for ss in (1, 2):
+            m, total = aligner._matches(T_true, q[None], grad, intr, 3.0, 3.0, 4.0, supersample=ss)
+            assert len(m.points) > 0.8 * total > 50
+            uv, _ = project_with_depth(T_true, intr.K, m.points)
+            misses[ss] = np.median(np.abs(((m.targets - uv) * m.normals).sum(1)))
+    finally:
+        aligner.close()
+    assert misses[2] < 0.8 * misses[1] and misses[2] < 0.3, misses

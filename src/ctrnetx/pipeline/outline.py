@@ -58,6 +58,15 @@ class OutlineConfig:
     max_frames: int = 40  # distinct joint configurations used, spread over the episode
     ignore_tool: bool = True  # no samples on the tool's outline: real robots carry other tools
     mesh_faces: int = 2000  # face budget per link mesh of the render
+    # the episode alignment's last `supersample_rounds` rounds (None: all) take the outline from
+    # renders this many times finer than the image (1: the image's pixels), which puts its
+    # samples closer to the robot's true boundary; the starts, the keep test and single frames
+    # use the image's pixels. Started from the reference pose, the alignment drifts 3.9 mm
+    # (median, 16 held-out synthetic episodes) on the image's pixels, 2.8 mm on renders twice as
+    # fine, 2.8 mm three times as fine (`bench/outline_drift.py`); the last 5 rounds at 2 cost
+    # about what all 15 at 1 do and gave the same poses as all 15 at 2 (README)
+    render_supersample: int = 2
+    supersample_rounds: int | None = 5
     bootstrap: int = 30  # cluster-bootstrap samples of the final solve for the uncertainty
     # 1-sigma = this factor x the bootstrap spread (frames and links in quadrature): the bootstrap
     # keeps the matches fixed, so it sees noise but not wrong matches or mesh-vs-robot differences.
@@ -156,13 +165,13 @@ def image_gradient(rgb: np.ndarray, blur_px: float) -> tuple[np.ndarray, np.ndar
     return cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3) / 8.0
 
 
-def outline_samples(seg: np.ndarray, depth: np.ndarray, intr: Intrinsics, T_cam_base: np.ndarray, step_px: float, skip_links: set[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def outline_samples(seg: np.ndarray, depth: np.ndarray, intr: Intrinsics, T_cam_base: np.ndarray, step_px: float, skip_links: set[int], border_px: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on the robot's outer outline in a rendered view.
 
     `seg (H, W)` link indices (< 0: not robot) and `depth (H, W)` m of a render at `T_cam_base`.
     Returns base-frame points `(N, 3)` m (back-projected from the outline pixels), the outward
-    image normals `(N, 2)` (unit) there and the link index `(N,)` of each. Outline pixels next to the image border, and pixels of
-    `skip_links`, are left out.
+    image normals `(N, 2)` (unit) there and the link index `(N,)` of each. Outline pixels within
+    `border_px` of the image border, and pixels of `skip_links`, are left out.
     """
     mask = (seg >= 0).astype(np.uint8)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -177,7 +186,8 @@ def outline_samples(seg: np.ndarray, depth: np.ndarray, intr: Intrinsics, T_cam_
     n = -np.stack([gx[v, u], gy[v, u]], 1)
     norm = np.linalg.norm(n, axis=1)
     h, w = seg.shape
-    keep = (norm > 1e-4) & np.isfinite(depth[v, u]) & (u > 2) & (v > 2) & (u < w - 3) & (v < h - 3)
+    b = int(border_px)
+    keep = (norm > 1e-4) & np.isfinite(depth[v, u]) & (u >= b) & (v >= b) & (u < w - b) & (v < h - b)
     if skip_links:
         keep &= ~np.isin(seg[v, u], sorted(skip_links))
     u, v, n, z = u[keep], v[keep], n[keep] / norm[keep, None], depth[v[keep], u[keep]]
@@ -279,11 +289,12 @@ class OutlineAligner:
         """The factor on the config's pixel settings for images of `intr`."""
         return self.cfg.pixel_scale if self.cfg.pixel_scale is not None else intr.width / REFERENCE_WIDTH_PX
 
-    def outline(self, T: np.ndarray, q: np.ndarray, intr: Intrinsics, step_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def outline(self, T: np.ndarray, q: np.ndarray, intr: Intrinsics, step_px: float, supersample: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Outline samples (points `(N, 3)` base frame, normals `(N, 2)`, links `(N,)`; see
-        `outline_samples`) of configuration `q (J,)` seen from `T`: from a new render, or from
-        the last one when `T` moves its outline points by at most `rerender_px`."""
-        key = np.asarray(q, dtype=np.float64).tobytes() + np.array([step_px, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height]).tobytes()
+        `outline_samples`) of configuration `q (J,)` seen from `T`, rendered `supersample` times
+        finer than `intr`: from a new render, or from the last one when `T` moves its outline
+        points by at most `rerender_px`."""
+        key = np.asarray(q, dtype=np.float64).tobytes() + np.array([step_px, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, supersample]).tobytes()
         last = self._outlines.get(key)
         if last is not None:
             T_last, X, n, link = last
@@ -293,19 +304,22 @@ class OutlineAligner:
                 moved = float(np.max(np.linalg.norm(project_with_depth(T, intr.K, X)[0] - project_with_depth(T_last, intr.K, X)[0], axis=1)))
             if moved <= self.cfg.rerender_px * self.pixel_scale(intr):
                 return X, n, link
+        ss = max(1, int(supersample))
+        fine = intr.scaled(ss) if ss > 1 else intr
         self.renderer.set_joints(q)
-        view = self.renderer.render(intr, T, rgb=False)
+        view = self.renderer.render(fine, T, rgb=False)
         self.renders += 1
-        X, n, link = outline_samples(view.seg, view.depth, intr, T, step_px, self.skip)
+        X, n, link = outline_samples(view.seg, view.depth, fine, T, step_px * ss, self.skip, border_px=3 * ss)
         self._outlines[key] = (T.copy(), X, n, link)
         return X, n, link
 
-    def _matches(self, T: np.ndarray, joints: np.ndarray, gradients: list, intr: Intrinsics, radius_px: float, step_px: float, min_edge: float) -> tuple[_Matches, int]:
-        """Outline samples of every frame at `T` and their edges; also the number of samples."""
+    def _matches(self, T: np.ndarray, joints: np.ndarray, gradients: list, intr: Intrinsics, radius_px: float, step_px: float, min_edge: float, supersample: int = 1) -> tuple[_Matches, int]:
+        """Outline samples of every frame at `T` (rendered `supersample` times finer than `intr`)
+        and their edges; also the number of samples."""
         pts, nrm, tgt, frm, lnk = [], [], [], [], []
         total = 0
         for k, (q, grad) in enumerate(zip(joints, gradients)):
-            X, n, link = self.outline(T, q, intr, step_px)
+            X, n, link = self.outline(T, q, intr, step_px, supersample)
             if not len(X):
                 continue
             total += len(X)
@@ -314,8 +328,8 @@ class OutlineAligner:
             pts.append(X[found])
             nrm.append(n[found])
             # outline pixels are the robot's outermost pixels: their centres lie half a pixel
-            # inside the boundary the image edge marks
-            tgt.append(uv[found] + (offset[found, None] - OUTLINE_INSET_PX) * n[found])
+            # (of the render) inside the boundary the image edge marks
+            tgt.append(uv[found] + (offset[found, None] - OUTLINE_INSET_PX / max(1, int(supersample))) * n[found])
             frm.append(np.full(int(found.sum()), k))
             lnk.append(link[found])
         if not pts:
@@ -328,10 +342,11 @@ class OutlineAligner:
         m, total = self._matches(T, joints, gradients, intr, within_px, self.cfg.sample_step_px * s, self.cfg.min_edge)
         return len(m.points) / total if total else 0.0
 
-    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, rounds: int | None = None, uncertainty: bool = True, search_start_px: float | None = None, require_gain: bool = True) -> tuple[np.ndarray, dict]:
+    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, rounds: int | None = None, uncertainty: bool = True, search_start_px: float | None = None, require_gain: bool = True, fine: bool = True) -> tuple[np.ndarray, dict]:
         """Refine `T0 (4, 4)` on frames `images` (RGB `(H, W, 3)`, pinhole: undistorted) with
         joints `(F, J)`, in `rounds` rounds with the search radius shrinking from `search_start_px`
-        (defaults: the config's). Returns the pose and a record:
+        (defaults: the config's); with `fine`, the last `supersample_rounds` on finer renders
+        (`render_supersample`). Returns the pose and a record:
         frames, outline samples and how many found an edge, the share of samples on an edge before
         / after, the frame- and link-bootstrap 1-sigma (when `uncertainty`), whether the result
         was kept (with `require_gain` the share of samples with an edge within `keep_within_px`
@@ -349,9 +364,11 @@ class OutlineAligner:
         tight_before = self.edge_share(T0, joints, grads, intr, keep_px) if require_gain else float("nan")
         T = T0.copy()
         m = None
+        fine_from = rounds if not fine else 0 if c.supersample_rounds is None else rounds - c.supersample_rounds
         for k in range(rounds):
             radius = (start_px + (c.search_end_px - start_px) * k / max(1, rounds - 1)) * s
-            m, _ = self._matches(T, joints, grads, intr, radius, c.sample_step_px * s, c.min_edge)
+            ss = c.render_supersample if k >= fine_from else 1
+            m, _ = self._matches(T, joints, grads, intr, radius, c.sample_step_px * s, c.min_edge, ss)
             if len(m.points) < 12:
                 break
             T = _solve(T, m, intr.K, c.loss_scale_px * s)
@@ -500,7 +517,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
 
     def scored(desc: dict, T: np.ndarray) -> tuple[dict, np.ndarray]:
         """The start `T` aligned briefly, and its record."""
-        Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False)
+        Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False, fine=False)
         return {**desc, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False}, Ta
 
     def beats(r: dict, top: dict) -> bool:
