@@ -198,7 +198,7 @@ class _EdgesNearTheTruth:
     def __init__(self, robot, T_true):
         self.robot, self.T_true, self.cfg = robot, T_true, OutlineConfig(start_depth_scales=(0.9, 1.1), start_rotations_deg=(8.0,))
 
-    def align(self, T, joints, images, intr, rounds=None, uncertainty=True, require_gain=True):
+    def align(self, T, joints, images, intr, rounds=None, uncertainty=True, require_gain=True, fine=True):
         deg = np.degrees(Rotation.from_matrix(T[:3, :3] @ self.T_true[:3, :3].T).magnitude())
         return T, {"edge_share_after": max(0.0, 1.0 - deg / 20.0)}
 
