@@ -66,7 +66,7 @@ def main() -> None:
     for p in paths:
         cells = []
         for s in args.supersample:
-            d, share, sec = drift(p, OutlineConfig(mesh_faces=args.mesh_faces, render_supersample=s, supersample_rounds=None), args.rounds, args.search_px)
+            d, share, sec = drift(p, OutlineConfig(mesh_faces=args.mesh_faces, render_supersample=s, supersample_rounds=args.rounds), args.rounds, args.search_px)
             table[s].append(d)
             cells.append(f"{d:.1f} / {share:.2f} / {sec:.1f}")
         name = os.sep.join(os.path.normpath(p).split(os.sep)[-3:])

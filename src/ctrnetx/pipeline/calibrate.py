@@ -90,10 +90,10 @@ class CalibrationConfig:
     # ones) the loss was at most 0.19 where it helped and 0.34-1.0 on the 8 it now drops, 7 of
     # which it had made worse (docs/error_budget.md)
     outline_max_agreement_loss: float = 0.3
-    # batch: the outline's last `outline_supersample_rounds` rounds (None: all) on renders
+    # batch: the outline's last `outline_supersample_rounds` rounds on renders
     # `outline_supersample` times finer than the image (`OutlineConfig.render_supersample`)
     outline_supersample: int = 2
-    outline_supersample_rounds: int | None = 5
+    outline_supersample_rounds: int = 5
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.

@@ -58,15 +58,16 @@ class OutlineConfig:
     max_frames: int = 40  # distinct joint configurations used, spread over the episode
     ignore_tool: bool = True  # no samples on the tool's outline: real robots carry other tools
     mesh_faces: int = 2000  # face budget per link mesh of the render
-    # the episode alignment's last `supersample_rounds` rounds (None: all) take the outline from
-    # renders this many times finer than the image (1: the image's pixels), which puts its
-    # samples closer to the robot's true boundary; the starts, the keep test and single frames
-    # use the image's pixels. Started from the reference pose, the alignment drifts 3.9 mm
-    # (median, 16 held-out synthetic episodes) on the image's pixels, 2.8 mm on renders twice as
-    # fine, 2.8 mm three times as fine (`bench/outline_drift.py`); the last 5 rounds at 2 cost
-    # about what all 15 at 1 do and gave the same poses as all 15 at 2 (README)
+    # The episode alignment's last `supersample_rounds` rounds (all when at least `rounds`) take
+    # the outline from renders this many times finer than the image (1: the image's pixels),
+    # which puts its samples closer to the robot's true boundary; the starts, the keep test and
+    # single frames use the image's pixels. Started from the reference pose, the alignment
+    # drifts 3.9 mm (median, 16 held-out synthetic episodes) on the image's pixels, 2.8 mm on
+    # renders twice as fine, 2.8 mm three times as fine (`bench/outline_drift.py`); the last 5
+    # rounds at 2 gave the poses of all 15 at 2 within 0.3 mm but one, for 1-6 s more per
+    # episode than the image's pixels (README)
     render_supersample: int = 2
-    supersample_rounds: int | None = 5
+    supersample_rounds: int = 5
     bootstrap: int = 30  # cluster-bootstrap samples of the final solve for the uncertainty
     # 1-sigma = this factor x the bootstrap spread (frames and links in quadrature): the bootstrap
     # keeps the matches fixed, so it sees noise but not wrong matches or mesh-vs-robot differences.
@@ -364,7 +365,7 @@ class OutlineAligner:
         tight_before = self.edge_share(T0, joints, grads, intr, keep_px) if require_gain else float("nan")
         T = T0.copy()
         m = None
-        fine_from = rounds if not fine else 0 if c.supersample_rounds is None else rounds - c.supersample_rounds
+        fine_from = rounds - min(rounds, max(0, c.supersample_rounds)) if fine else rounds
         for k in range(rounds):
             radius = (start_px + (c.search_end_px - start_px) * k / max(1, rounds - 1)) * s
             ss = c.render_supersample if k >= fine_from else 1
