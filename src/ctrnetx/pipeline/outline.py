@@ -590,6 +590,7 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
             record["start"] = next(r["start"] for r in starts if r["chosen"])
         record["renders"] = aligner.renders
         record["pixel_scale"] = aligner.pixel_scale(intr)
+        record["render_supersample"], record["supersample_rounds"] = cfg.render_supersample, cfg.supersample_rounds  # the finer renders of the last rounds
         record["image_size"] = [intr.width, intr.height]  # where the alignment worked
         record["seconds"] = round(time.perf_counter() - t0, 2)
     finally:
