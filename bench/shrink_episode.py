@@ -5,7 +5,10 @@ footage (`CalibrationConfig.detect_zoom_below`). With --canvas C the frame is C 
 original size instead, so that the robot is small in the image at the original's resolution (a
 far camera with a high-resolution sensor: `--scale 1 --canvas 3`). `--scale S --canvas S` with S > 1
 enlarges every image (bicubic) instead: the same view at a higher resolution, for checking that
-pixel settings carry over to larger images.
+pixel settings carry over to larger images. With --canvas below --scale the enlarged image is cut
+to the frame around its centre: a camera with a narrower view from the same place, so that more of
+the robot is cut off by the frame (`--scale 1.5 --canvas 1`: the middle two thirds of each image at
+the original resolution; every pixel then holds 1/1.5 of the original detail).
 
     python bench/shrink_episode.py EP OUT [--scale 0.5] [--canvas 1] [--seed 0]
 
@@ -41,8 +44,8 @@ def main() -> None:
     args = ap.parse_args()
     if not 0.05 <= args.scale <= 8.0:
         sys.exit("error: --scale must lie in [0.05, 8]")
-    if not max(1.0, args.scale) <= args.canvas <= 8.0:
-        sys.exit("error: --canvas must lie in [max(1, --scale), 8]")
+    if not 1.0 <= args.canvas <= 8.0:
+        sys.exit("error: --canvas must lie in [1, 8]")
     if os.path.exists(args.out):
         sys.exit(f"error: {args.out} exists; remove it or choose another folder")
     with open(os.path.join(args.episode, "camera.json")) as f:
@@ -50,7 +53,7 @@ def main() -> None:
     W0, H0 = int(cam["width"]), int(cam["height"])
     W, H = round(W0 * args.canvas), round(H0 * args.canvas)
     w, h = max(1, round(W0 * args.scale)), max(1, round(H0 * args.scale))
-    ox, oy = (W - w) // 2, (H - h) // 2
+    ox, oy = (W - w) // 2, (H - h) // 2  # negative: the scaled image is cut to the frame
     sx, sy = w / W0, h / H0
     K = np.asarray(cam["K"], dtype=np.float64)
     K[0, 0] *= sx
@@ -68,9 +71,12 @@ def main() -> None:
     for name in names:
         image = read_image(os.path.join(args.episode, "images", name))
         frame = np.clip(114 + rng.normal(0, 4, (H, W, 3)), 0, 255).astype(np.uint8)
-        frame[oy : oy + h, ox : ox + w] = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if args.scale <= 1 else cv2.INTER_CUBIC)
+        scaled = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if args.scale <= 1 else cv2.INTER_CUBIC)
+        fx0, fy0, sx0, sy0 = max(ox, 0), max(oy, 0), max(-ox, 0), max(-oy, 0)
+        cw, ch = min(w - sx0, W - fx0), min(h - sy0, H - fy0)
+        frame[fy0 : fy0 + ch, fx0 : fx0 + cw] = scaled[sy0 : sy0 + ch, sx0 : sx0 + cw]
         write_image(os.path.join(args.out, "images", name), frame)
-    print(f"{len(names)} images resized to {w}x{h} inside {W}x{H} -> {args.out}")
+    print(f"{len(names)} images resized to {w}x{h} {'inside' if w <= W and h <= H else 'cut to'} {W}x{H} -> {args.out}")
 
 
 if __name__ == "__main__":
