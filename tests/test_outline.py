@@ -387,3 +387,51 @@ def test_finer_renders_put_the_outline_on_the_robots_true_boundary(episode_dir, 
     finally:
         aligner.close()
     assert misses[2] < 0.8 * misses[1] and misses[2] < 0.3, misses
+
+
+def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_dir, panda):
+    """Against the robot's boundary plus blobs of clutter beside it (edges that disagree with the
+    rest), the alignment started at the true pose walks less far when its last rounds use a
+    tighter soft-L1 scale; with `fine=False` that scale is not used at all."""
+    import cv2
+
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    intr = ep.intrinsics
+    frames = [0, len(ep) // 2, len(ep) - 1]
+    rng = np.random.default_rng(3)
+    images = []
+    probe = OutlineAligner(panda, OutlineConfig(ignore_tool=False))
+    try:
+        for f in frames:
+            probe.renderer.set_joints(ep.joints[f])
+            seg = probe.renderer.render(intr.scaled(4), T_true, rgb=False).seg
+            cover = cv2.resize((seg >= 0).astype(np.float32), (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+            image = 100 + 50 * cover  # a faint boundary: stray edges of full contrast beat it where they are near
+            ys, xs = np.nonzero(cv2.morphologyEx((cover > 0.5).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)))
+            for k in rng.choice(len(xs), size=min(len(xs), 60), replace=False):
+                # a blob up to 6 px from the boundary, bright or dark: a stray edge inside the search radius
+                centre = (int(xs[k] + rng.integers(-6, 7)), int(ys[k] + rng.integers(-6, 7)))
+                cv2.circle(image, centre, int(rng.integers(2, 4)), float(rng.choice([0.0, 255.0])), -1)
+            images.append(np.repeat(np.clip(image, 0, 255)[..., None], 3, axis=2).astype(np.uint8))
+    finally:
+        probe.close()
+    X = panda.keypoints(__import__("torch").as_tensor(ep.joints[frames], dtype=__import__("torch").float64), "dream").numpy().reshape(-1, 3)
+
+    def walked(fine_loss: float, fine: bool) -> tuple[float, np.ndarray]:
+        aligner = OutlineAligner(panda, OutlineConfig(ignore_tool=False, render_supersample=1, supersample_rounds=4, loss_scale_px=3.0, fine_loss_scale_px=fine_loss))
+        try:
+            T, _ = aligner.align(T_true, ep.joints[frames], images, intr, rounds=4, uncertainty=False, search_start_px=4.0, require_gain=False, fine=fine)
+        finally:
+            aligner.close()
+        a, _ = project_with_depth(T, intr.K, X)
+        b, _ = project_with_depth(T_true, intr.K, X)
+        return float(np.linalg.norm(a - b, axis=1).mean()), T
+
+    tight, _ = walked(0.7, fine=True)
+    loose, T_loose = walked(3.0, fine=True)
+    _, T_unused = walked(0.7, fine=False)
+    assert tight < 0.8 * loose, (tight, loose)
+    np.testing.assert_allclose(T_unused, T_loose, atol=1e-9)

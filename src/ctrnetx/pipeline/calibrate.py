@@ -94,6 +94,8 @@ class CalibrationConfig:
     # `outline_supersample` times finer than the image (`OutlineConfig.render_supersample`)
     outline_supersample: int = 2
     outline_supersample_rounds: int = 5
+    # ... with this soft-L1 scale (px) of the point-to-edge distance (`OutlineConfig.fine_loss_scale_px`)
+    outline_fine_loss_scale_px: float = 0.7
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -704,7 +706,7 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     `pixel_scale`: `OutlineConfig.pixel_scale`."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
-    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale, render_supersample=cfg.outline_supersample, supersample_rounds=cfg.outline_supersample_rounds)
+    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale, render_supersample=cfg.outline_supersample, supersample_rounds=cfg.outline_supersample_rounds, fine_loss_scale_px=cfg.outline_fine_loss_scale_px)
     T, record = align_outline(episode, robot, T_keypoints, ocfg, agreement if cfg.outline_starts else None)
     before, after = agreement(T_keypoints, used), agreement(T, used)
     record["keypoint_agreement_before"], record["keypoint_agreement_after"] = round(before, 4), round(after, 4)

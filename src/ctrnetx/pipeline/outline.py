@@ -68,6 +68,13 @@ class OutlineConfig:
     # episode than the image's pixels (README)
     render_supersample: int = 2
     supersample_rounds: int = 5
+    # ... and those last rounds measure the point-to-edge distance with this soft-L1 scale instead
+    # of loss_scale_px: near the end the matches are close, and a tighter scale lets the edges
+    # that disagree with the rest (texture, occluders, shadows) pull less. Started from the
+    # reference pose (`bench/outline_drift.py --set fine_loss_scale_px=S`), the 16 tuning
+    # episodes drift 3.8 / 3.5 / 3.0 mm (mean; median 2.5 / 2.5 / 2.3) at 1.5 / 1.0 / 0.7 px,
+    # 0.7 closer on 8 and further on none; chosen there, then run on the rest (README)
+    fine_loss_scale_px: float = 0.7
     bootstrap: int = 30  # cluster-bootstrap samples of the final solve for the uncertainty
     # 1-sigma = this factor x the bootstrap spread (frames and links in quadrature): the bootstrap
     # keeps the matches fixed, so it sees noise but not wrong matches or mesh-vs-robot differences.
@@ -347,7 +354,7 @@ class OutlineAligner:
         """Refine `T0 (4, 4)` on frames `images` (RGB `(H, W, 3)`, pinhole: undistorted) with
         joints `(F, J)`, in `rounds` rounds with the search radius shrinking from `search_start_px`
         (defaults: the config's); with `fine`, the last `supersample_rounds` on finer renders
-        (`render_supersample`). Returns the pose and a record:
+        (`render_supersample`) and with the soft-L1 scale `fine_loss_scale_px`. Returns the pose and a record:
         frames, outline samples and how many found an edge, the share of samples on an edge before
         / after, the frame- and link-bootstrap 1-sigma (when `uncertainty`), whether the result
         was kept (with `require_gain` the share of samples with an edge within `keep_within_px`
@@ -366,13 +373,15 @@ class OutlineAligner:
         T = T0.copy()
         m = None
         fine_from = rounds - min(rounds, max(0, c.supersample_rounds)) if fine else rounds
+        loss_px = c.loss_scale_px * s
         for k in range(rounds):
             radius = (start_px + (c.search_end_px - start_px) * k / max(1, rounds - 1)) * s
             ss = c.render_supersample if k >= fine_from else 1
             m, _ = self._matches(T, joints, grads, intr, radius, c.sample_step_px * s, c.min_edge, ss)
             if len(m.points) < 12:
                 break
-            T = _solve(T, m, intr.K, c.loss_scale_px * s)
+            loss_px = (c.fine_loss_scale_px if k >= fine_from else c.loss_scale_px) * s
+            T = _solve(T, m, intr.K, loss_px)
         after = self.edge_share(T, joints, grads, intr, final_px)
         record = {"frames": len(images), "edge_share_before": round(before, 4), "edge_share_after": round(after, 4), "points": int(len(m.points)) if m is not None else 0}
         gained = True
@@ -383,7 +392,7 @@ class OutlineAligner:
         kept = m is not None and len(m.points) >= 12 and gained
         record["kept"] = bool(kept)
         if kept and uncertainty:
-            record.update(self._bootstrap(T, m, intr.K, c.loss_scale_px * s))
+            record.update(self._bootstrap(T, m, intr.K, loss_px))  # resampling the last round's solve
             for unit in ("translation_m", "rotation_deg"):
                 spread = [record[k] for k in (f"frame_bootstrap_std_{unit}", f"link_bootstrap_std_{unit}") if k in record]
                 if spread:
@@ -591,6 +600,7 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
         record["renders"] = aligner.renders
         record["pixel_scale"] = aligner.pixel_scale(intr)
         record["render_supersample"], record["supersample_rounds"] = cfg.render_supersample, cfg.supersample_rounds  # the finer renders of the last rounds
+        record["fine_loss_scale_px"] = cfg.fine_loss_scale_px  # ... and their soft-L1 scale
         record["image_size"] = [intr.width, intr.height]  # where the alignment worked
         record["seconds"] = round(time.perf_counter() - t0, 2)
     finally:
