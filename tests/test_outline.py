@@ -394,6 +394,7 @@ def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_di
     rest), the alignment started at the true pose walks less far when its last rounds use a
     tighter soft-L1 scale; with `fine=False` that scale is not used at all."""
     import cv2
+    import torch
 
     from ctrnetx.geometry.intrinsics import project_with_depth
 
@@ -418,7 +419,7 @@ def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_di
             images.append(np.repeat(np.clip(image, 0, 255)[..., None], 3, axis=2).astype(np.uint8))
     finally:
         probe.close()
-    X = panda.keypoints(__import__("torch").as_tensor(ep.joints[frames], dtype=__import__("torch").float64), "dream").numpy().reshape(-1, 3)
+    X = panda.keypoints(torch.as_tensor(ep.joints[frames], dtype=torch.float64), "dream").numpy().reshape(-1, 3)
 
     def walked(fine_loss: float, fine: bool) -> tuple[float, np.ndarray]:
         aligner = OutlineAligner(panda, OutlineConfig(ignore_tool=False, render_supersample=1, supersample_rounds=4, loss_scale_px=3.0, fine_loss_scale_px=fine_loss))
