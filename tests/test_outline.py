@@ -389,20 +389,13 @@ def test_finer_renders_put_the_outline_on_the_robots_true_boundary(episode_dir, 
     assert misses[2] < 0.8 * misses[1] and misses[2] < 0.3, misses
 
 
-def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_dir, panda):
-    """Against the robot's boundary plus blobs of clutter beside it (edges that disagree with the
-    rest), the alignment started at the true pose walks less far when its last rounds use a
-    tighter soft-L1 scale; with `fine=False` that scale is not used at all."""
+def _boundary_with_clutter(panda, ep, T_true, frames, seed=3):
+    """Images of `frames` whose only edges are the robot's faint boundary at `T_true` and blobs
+    of full contrast beside it (stray edges within the search radius)."""
     import cv2
-    import torch
 
-    from ctrnetx.geometry.intrinsics import project_with_depth
-
-    ep = load_episode(episode_dir, panda.joint_names)
-    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
     intr = ep.intrinsics
-    frames = [0, len(ep) // 2, len(ep) - 1]
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     images = []
     probe = OutlineAligner(panda, OutlineConfig(ignore_tool=False))
     try:
@@ -413,12 +406,33 @@ def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_di
             image = 100 + 50 * cover  # a faint boundary: stray edges of full contrast beat it where they are near
             ys, xs = np.nonzero(cv2.morphologyEx((cover > 0.5).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)))
             for k in rng.choice(len(xs), size=min(len(xs), 60), replace=False):
-                # a blob up to 6 px from the boundary, bright or dark: a stray edge inside the search radius
+                # a blob up to 6 px from the boundary, bright or dark
                 centre = (int(xs[k] + rng.integers(-6, 7)), int(ys[k] + rng.integers(-6, 7)))
                 cv2.circle(image, centre, int(rng.integers(2, 4)), float(rng.choice([0.0, 255.0])), -1)
             images.append(np.repeat(np.clip(image, 0, 255)[..., None], 3, axis=2).astype(np.uint8))
     finally:
         probe.close()
+    return images
+
+
+def _walked_px(T, T_true, K, X):
+    """Mean image distance (px) between `X (N, 3)` projected under `T` and under `T_true`."""
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    return float(np.linalg.norm(project_with_depth(T, K, X)[0] - project_with_depth(T_true, K, X)[0], axis=1).mean())
+
+
+def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_dir, panda):
+    """Against the robot's boundary plus blobs of clutter beside it (edges that disagree with the
+    rest), the alignment started at the true pose walks less far when its last rounds use a
+    tighter soft-L1 scale; with `fine=False` that scale is not used at all."""
+    import torch
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    intr = ep.intrinsics
+    frames = [0, len(ep) // 2, len(ep) - 1]
+    images = _boundary_with_clutter(panda, ep, T_true, frames)
     X = panda.keypoints(torch.as_tensor(ep.joints[frames], dtype=torch.float64), "dream").numpy().reshape(-1, 3)
 
     def walked(fine_loss: float, fine: bool) -> tuple[float, np.ndarray]:
@@ -427,12 +441,43 @@ def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_di
             T, _ = aligner.align(T_true, ep.joints[frames], images, intr, rounds=4, uncertainty=False, search_start_px=4.0, require_gain=False, fine=fine)
         finally:
             aligner.close()
-        a, _ = project_with_depth(T, intr.K, X)
-        b, _ = project_with_depth(T_true, intr.K, X)
-        return float(np.linalg.norm(a - b, axis=1).mean()), T
+        return _walked_px(T, T_true, intr.K, X), T
 
     tight, _ = walked(0.7, fine=True)
     loose, T_loose = walked(3.0, fine=True)
     _, T_unused = walked(0.7, fine=False)
     assert tight < 0.8 * loose, (tight, loose)
     np.testing.assert_allclose(T_unused, T_loose, atol=1e-9)
+
+
+def test_a_single_frames_last_rounds_use_the_tighter_loss(episode_dir, panda):
+    """A single frame's fit (outline and keypoints together) started at the true pose, against its
+    faint boundary with clutter and keypoints detected 3 px off: its last rounds at the tighter
+    soft-L1 scale walk less far than at the loose one, and with no such rounds the tight scale
+    changes nothing."""
+    import torch
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    intr = ep.intrinsics
+    f = len(ep) // 2
+    image = _boundary_with_clutter(panda, ep, T_true, [f], seed=5)[0]
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    points = panda.keypoints(torch.as_tensor(ep.joints[f : f + 1], dtype=torch.float64), "dream").numpy()[0]
+    uv = project_with_depth(T_true, intr.K, points)[0] + np.random.default_rng(1).normal(0, 3.0, (len(points), 2))
+
+    def walked(fine_loss: float, fine_rounds: int) -> tuple[float, np.ndarray]:
+        aligner = OutlineAligner(panda, OutlineConfig(ignore_tool=False, loss_scale_px=3.0, fine_loss_scale_px=fine_loss, frame_fine_rounds=fine_rounds, frame_min_edge_gain=-1.0))
+        try:
+            T, record = aligner.align_frame(T_true, ep.joints[f], image, intr, points, uv)
+        finally:
+            aligner.close()
+        assert record["kept"]
+        return _walked_px(T, T_true, intr.K, points), T
+
+    tight, _ = walked(0.7, 3)
+    loose, T_loose = walked(3.0, 3)
+    _, T_none = walked(0.7, 0)
+    assert tight < 0.9 * loose, (tight, loose)  # 0.20 against 0.26 px when written
+    np.testing.assert_allclose(T_none, T_loose, atol=1e-9)

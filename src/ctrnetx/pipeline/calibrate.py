@@ -94,7 +94,8 @@ class CalibrationConfig:
     # `outline_supersample` times finer than the image (`OutlineConfig.render_supersample`)
     outline_supersample: int = 2
     outline_supersample_rounds: int = 5
-    # ... with this soft-L1 scale (px) of the point-to-edge distance (`OutlineConfig.fine_loss_scale_px`)
+    # ... with this soft-L1 scale (px) of the point-to-edge distance (`OutlineConfig.fine_loss_scale_px`;
+    # single mode's frame fits use it in their last rounds too)
     outline_fine_loss_scale_px: float = 0.7
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
@@ -597,7 +598,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         if cfg.outline and any(candidates):
             from ctrnetx.pipeline.outline import OutlineConfig, align_frames
 
-            chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=px_scale), progress)
+            chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=px_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px), progress)
         frame_sources = [None] * len(episode)
         for i, j in enumerate(chosen):
             if j is not None:

@@ -125,6 +125,10 @@ class OutlineConfig:
     frame_keypoint_weight: float = 1.0
     frame_keypoint_scale_px: float = 3.0
     frame_min_edge_gain: float = 0.02
+    # the last frame_fine_rounds of those rounds measure the outline's distances with
+    # fine_loss_scale_px instead of loss_scale_px, as the episode alignment's last rounds do
+    # (single-frame AUC on panda_1 53.6 -> 55.3, on the 16 tuning episodes 55.7 -> 56.7; README)
+    frame_fine_rounds: int = 3
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
     # panda_1 and the tuning and held-out synthetic episodes, README): for smaller moves the same
@@ -405,6 +409,7 @@ class OutlineAligner:
 
         `q (J,)` joints, `image (H, W, 3)` RGB (pinhole: undistorted), `points (N, 3)` the
         keypoints (base frame, m) the frame's PnP used and their detections `uv (N, 2)` px.
+        The last `frame_fine_rounds` rounds use the soft-L1 scale `fine_loss_scale_px`.
         Returns the pose and a record: the share of the outline on edges at `T0` and after,
         and whether the fit was kept (at least `frame_min_edge_gain` more on edges; else, or
         when fewer than 12 outline points find an edge, `T0` itself is returned)."""
@@ -420,7 +425,8 @@ class OutlineAligner:
             m, _ = self._matches(T, q[None], grad, intr, radius, c.sample_step_px * s, c.min_edge)
             if len(m.points) < 12:
                 break
-            T = _solve_with_keypoints(T, m, intr.K, c.loss_scale_px * s, points, uv, c.frame_keypoint_scale_px * s, c.frame_keypoint_weight)
+            loss_px = (c.fine_loss_scale_px if k >= c.frame_rounds - c.frame_fine_rounds else c.loss_scale_px) * s
+            T = _solve_with_keypoints(T, m, intr.K, loss_px, points, uv, c.frame_keypoint_scale_px * s, c.frame_keypoint_weight)
             fitted = True
         after = self.edge_share(T, q[None], grad, intr, final_px) if fitted else before
         kept = fitted and after >= before + c.frame_min_edge_gain
