@@ -1,7 +1,10 @@
 """Split an episode in time into two episodes (first frames / the rest), e.g. to self-train on one
-part of a real episode and score on joint configurations it did not see.
+part of a real episode and score on joint configurations it did not see; or into N consecutive
+windows, short episodes of a few configurations each from one camera (`--windows N --out DIR`:
+DIR/episodes/w0 ... w{N-1}, frames split as evenly as whole numbers allow, the last takes the rest).
 
     python bench/split_episode.py EP --first A --rest B [--fraction 0.5]
+    python bench/split_episode.py EP --windows 7 --out DIR
 
 Both halves get the episode's camera.json, robot.json and, where present, ground_truth.json and
 dataset_extrinsics.json (the camera is fixed, so one pose holds for both); images are linked, not
@@ -41,20 +44,33 @@ def write_part(src: str, out: str, header: list[str], rows: list[list[str]]) -> 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("episode")
-    ap.add_argument("--first", required=True, help="folder for the first frames")
-    ap.add_argument("--rest", required=True, help="folder for the other frames")
+    ap.add_argument("--first", help="folder for the first frames")
+    ap.add_argument("--rest", help="folder for the other frames")
     ap.add_argument("--fraction", type=float, default=0.5, help="share of the frames in --first")
+    ap.add_argument("--windows", type=int, default=0, help="instead: this many consecutive windows, into --out")
+    ap.add_argument("--out", help="with --windows: the dataset folder to write")
     args = ap.parse_args()
     with open(os.path.join(args.episode, "joints.csv"), newline="") as f:
         table = list(csv.reader(f))
     header, rows = table[0], table[1:]
-    cut = int(round(args.fraction * len(rows)))
-    if not 0 < cut < len(rows):
-        sys.exit(f"error: --fraction {args.fraction} leaves one part empty ({len(rows)} frames)")
-    write_part(args.episode, args.first, header, rows[:cut])
-    write_part(args.episode, args.rest, header, rows[cut:])
+    if args.windows:
+        if not args.out or not 1 < args.windows <= len(rows):
+            sys.exit(f"error: --windows needs --out and 2 to {len(rows)} windows ({len(rows)} frames)")
+        size = len(rows) // args.windows
+        outs = [os.path.join(args.out, "episodes", f"w{k}") for k in range(args.windows)]
+        for k, out in enumerate(outs):
+            write_part(args.episode, out, header, rows[k * size : (k + 1) * size if k < args.windows - 1 else len(rows)])
+    else:
+        if not args.first or not args.rest:
+            sys.exit("error: give --first and --rest (or --windows N --out DIR)")
+        cut = int(round(args.fraction * len(rows)))
+        if not 0 < cut < len(rows):
+            sys.exit(f"error: --fraction {args.fraction} leaves one part empty ({len(rows)} frames)")
+        write_part(args.episode, args.first, header, rows[:cut])
+        write_part(args.episode, args.rest, header, rows[cut:])
+        outs = [args.first, args.rest]
     robot = load_robot(robot_ref_of(args.episode))
-    for out in (args.first, args.rest):
+    for out in outs:
         ep = load_episode(out, robot.joint_names)
         print(f"{out}: {len(ep)} frames, {len(distinct_configurations(ep.joints))} distinct joint configurations")
 

@@ -195,12 +195,17 @@ class _EdgesNearTheTruth:
     it by its rotation from `T_true` (share 1 at the truth, 0 at 20 deg and beyond), the way a
     cluttered image gives a narrow basin."""
 
-    def __init__(self, robot, T_true):
+    def __init__(self, robot, T_true, coarse_share=None):
         self.robot, self.T_true, self.cfg = robot, T_true, OutlineConfig(start_depth_scales=(0.9, 1.1), start_rotations_deg=(8.0,))
+        self.coarse_share = coarse_share  # the share within the final search radius; None: the same as near the outline
 
-    def align(self, T, joints, images, intr, rounds=None, uncertainty=True, require_gain=True, fine=True):
+    def align(self, T, joints, images, intr, rounds=None, uncertainty=True, require_gain=True, fine=True, share_within_px=None):
         deg = np.degrees(Rotation.from_matrix(T[:3, :3] @ self.T_true[:3, :3].T).magnitude())
-        return T, {"edge_share_after": max(0.0, 1.0 - deg / 20.0)}
+        share = max(0.0, 1.0 - deg / 20.0)
+        record = {"edge_share_after": share if self.coarse_share is None else self.coarse_share}
+        if share_within_px is not None:
+            record["edge_share_within_px_after"] = share
+        return T, record
 
 
 def test_a_start_turned_across_the_view_is_replaced_by_a_turned_one(episode_dir, panda):
@@ -225,6 +230,46 @@ def test_a_start_turned_across_the_view_is_replaced_by_a_turned_one(episode_dir,
     # a turned start that explains the detections clearly worse does not win
     records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, lambda T: 1.0 if np.allclose(T, T0) else 0.9)
     assert records[0]["chosen"] and np.allclose(T, T0) and len(records) == 1 + 2 + 4
+
+
+def test_starts_are_compared_by_the_edges_close_to_their_outline(episode_dir, panda):
+    """In clutter every start finds an edge within the final search radius (3 px); only the share
+    within `start_judge_within_px` (1 px) tells the start near the truth from the rest."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = start_poses(T_true, robot_centre(panda, ep.joints), (), (8.0,))[3][1]  # turned 8 deg about y
+    aligner = _EdgesNearTheTruth(panda, T_true, coarse_share=0.97)
+    aligner.cfg.start_climb_steps = 0
+    records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, lambda T: 1.0)
+    assert next(r for r in records if r["chosen"])["start"] == "turned -8 deg about camera y"
+    assert np.allclose(T, T_true, atol=1e-9) and records[0]["edge_share_within_judge_px"] == pytest.approx(0.6)
+    # judged within the final search radius, no start gains: the keypoint estimate stays
+    aligner.cfg.start_judge_within_px = None
+    records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, lambda T: 1.0)
+    assert records[0]["chosen"] and np.allclose(T, T0) and "edge_share_within_judge_px" not in records[0]
+
+
+def test_a_start_whose_outline_lies_on_edges_wins_without_keypoint_agreement(episode_dir, panda):
+    """Detections that are mostly wrong: every start but the keypoint estimate explains fewer of
+    them. A start whose outline then lies almost entirely on edges (`trusted_edge_share`) still
+    wins; one that only gains the margin does not."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = start_poses(T_true, robot_centre(panda, ep.joints), (), (8.0,))[3][1]  # turned 8 deg about y: share 0.6
+    aligner = _EdgesNearTheTruth(panda, T_true)
+    aligner.cfg.start_climb_steps = 0
+    agreement = lambda T: 0.3 if np.allclose(T, T0) else 0.2  # noqa: E731
+    records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, agreement)
+    assert next(r for r in records if r["chosen"])["start"] == "turned -8 deg about camera y"
+    assert np.allclose(T, T_true, atol=1e-9)
+    # the turned start's share (1.0) below the trusted share: the agreement rule holds
+    aligner.cfg.trusted_edge_share = 1.01
+    records, T = choose_start(aligner, T0, ep.joints, [], ep.intrinsics, agreement)
+    assert records[0]["chosen"] and np.allclose(T, T0)
+    # too few configurations to trust an outline over the detections
+    aligner.cfg.trusted_edge_share = 0.95
+    records, T = choose_start(aligner, T0, ep.joints[:2], [], ep.intrinsics, agreement)
+    assert records[0]["chosen"]
 
 
 def test_turned_starts_keep_the_robot_centre_in_place():

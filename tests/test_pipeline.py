@@ -378,6 +378,7 @@ def test_an_outline_fit_the_keypoints_contradict_is_dropped_and_called_doubtful(
     assert episode_errors(cal.T_cam_base, T_true, panda, ep.joints)["translation_m"] < 0.005
     assert cal.summary["verdict"]["label"] == "doubtful"
     assert any("two cues disagree" in r for r in cal.summary["verdict"]["reasons"])
+    assert not o.get("trusted_over_keypoints")
     shift = np.eye(4)
     shift[0, 3] = 0.001
     fitted["pose"] = lambda T0: shift @ T0  # 1 mm: the keypoints still agree, the fit is reported
@@ -386,3 +387,46 @@ def test_an_outline_fit_the_keypoints_contradict_is_dropped_and_called_doubtful(
     assert o["kept"] and not o.get("contradicts_keypoints")
     assert np.allclose(cal.T_cam_base, shift @ np.array(o["T_cam_base_keypoints"]))
     assert cal.summary["uncertainty"]["sigma_source"] == "outline"
+
+
+def test_an_outline_on_edges_everywhere_is_reported_although_the_keypoints_contradict_it(episode_dir, panda, monkeypatch):
+    """The same fit turned 10 deg away, but with its outline on image edges almost everywhere in
+    4 configurations (`outline_trusted_edge_share`): the detections are what is wrong, the fit is
+    reported, and the verdict says that the two cues disagree (at best usable). In 2
+    configurations, or with a 1-sigma of its own above the doubtful level, it is not trusted:
+    dropped as before."""
+    import cv2
+
+    import ctrnetx.pipeline.outline as outline
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, _ = _oracle(ep, gt, panda, 0.3, 0.0)
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(10.0), 0.0]))[0]
+    frames, sigma = {"n": 4}, {"t": 0.001}
+
+    def fake_align(episode, robot, T0, cfg=None, keypoint_agreement=None):
+        return turn @ T0, {"frames": frames["n"], "edge_share_before": 0.9, "edge_share_after": 0.99, "edge_share_within_keep_px_after": 0.97, "points": 500, "kept": True,
+                           "sigma_translation_m": sigma["t"], "sigma_rotation_deg": 0.1}
+
+    monkeypatch.setattr(outline, "align_outline", fake_align)
+    cfg = CalibrationConfig(bootstrap=0)
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    o = cal.summary["outline"]
+    assert o["kept"] and o["trusted_over_keypoints"] and not o.get("contradicts_keypoints")
+    assert o["keypoint_agreement_before"] - o["keypoint_agreement_after"] > cfg.outline_max_agreement_loss
+    assert np.allclose(cal.T_cam_base, turn @ np.array(o["T_cam_base_keypoints"]))
+    assert cal.summary["verdict"]["label"] == "usable"
+    assert any("the outline is reported" in r for r in cal.summary["verdict"]["reasons"])
+    frames["n"] = 2
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    o = cal.summary["outline"]
+    assert o["contradicts_keypoints"] and not o["kept"] and not o.get("trusted_over_keypoints")
+    # a fit its own bootstrap does not pin down (1-sigma above the verdict's doubtful level) is not trusted either
+    frames["n"], sigma["t"] = 4, 2 * cfg.verdict_doubtful_m
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    assert cal.summary["outline"]["contradicts_keypoints"]
+    sigma["t"] = 0.001
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, outline_trusted_edge_share=1.01))
+    assert cal.summary["outline"]["contradicts_keypoints"]

@@ -236,11 +236,15 @@ def _print_calibration(res: dict) -> None:
         chosen = next((r for r in o.get("starts", []) if r["chosen"]), None)
         if chosen is not None and chosen is not o["starts"][0]:
             ref = o["starts"][0]
-            typer.echo(f"outline: started from the keypoint estimate {_start_words(chosen)} (briefly aligned, {100 * chosen['edge_share']:.0f} % of its outline on edges vs {100 * ref['edge_share']:.0f} %, "
+            key = "edge_share_within_judge_px" if "edge_share_within_judge_px" in chosen else "edge_share"  # the share the starts were compared by
+            typer.echo(f"outline: started from the keypoint estimate {_start_words(chosen)} (briefly aligned, {100 * chosen[key]:.0f} % of its outline on edges vs {100 * ref[key]:.0f} %, "
                        f"keypoint agreement {100 * chosen['keypoint_agreement']:.0f} % vs {100 * ref['keypoint_agreement']:.0f} %)")
         if o["kept"]:
             typer.echo(f"outline: {100 * o['edge_share_before']:.0f} % -> {100 * o['edge_share_after']:.0f} % of the rendered outline on image edges in {o['frames']} configurations; "
                        f"moved the keypoint estimate by {o['moved_translation_m'] * 1000:.1f} mm / {o['moved_rotation_deg']:.2f} deg ({o['seconds']:.1f} s)")
+            if o.get("trusted_over_keypoints"):
+                typer.echo(f"outline: used although its pose explains only {100 * o['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on "
+                           f"(the keypoint estimate {100 * o['keypoint_agreement_before']:.0f} %): {100 * o['edge_share_within_keep_px_after']:.0f} % of it lies on image edges")
         elif o.get("contradicts_keypoints"):
             typer.echo(f"outline: not used (its pose explains {100 * o['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on, the keypoint estimate {100 * o['keypoint_agreement_before']:.0f} %)")
         else:

@@ -90,6 +90,13 @@ class CalibrationConfig:
     # ones) the loss was at most 0.19 where it helped and 0.34-1.0 on the 8 it now drops, 7 of
     # which it had made worse (docs/error_budget.md)
     outline_max_agreement_loss: float = 0.3
+    # ... unless at least this share of its outline lies on edges within `outline_keep_within_px`
+    # over at least 3 configurations: such an outline is trusted over the detections, in the
+    # choice of the start too (`OutlineConfig.trusted_edge_share`; above 1: never)
+    outline_trusted_edge_share: float = 0.95
+    # the starts are compared by the share of their outline on edges within this radius (px at 320
+    # px width; `OutlineConfig.start_judge_within_px`; 0: the final search radius) ...
+    outline_start_judge_within_px: float = 1.0
     # batch: the outline's last `outline_supersample_rounds` rounds on renders
     # `outline_supersample` times finer than the image (`OutlineConfig.render_supersample`)
     outline_supersample: int = 2
@@ -437,6 +444,11 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
         label = "doubtful"
         reasons.append(f"the robot's outline fits a pose that only {100 * outline['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on agree with "
                        f"(the keypoint estimate: {100 * outline['keypoint_agreement_before']:.0f} %): the two cues disagree, the keypoint estimate is reported")
+    if outline and outline.get("trusted_over_keypoints"):
+        label = "usable" if label == "good" else label
+        reasons.append(f"only {100 * outline['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on agree with the robot's outline "
+                       f"(the keypoint estimate: {100 * outline['keypoint_agreement_before']:.0f} %); the outline is reported: "
+                       f"{100 * outline['edge_share_within_keep_px_after']:.0f} % of it lies on image edges in {outline['frames']} joint configurations")
     if outline and outline["kept"] and outline["edge_share_after"] < outline["min_edge_share"]:
         label = "doubtful"
         reasons.append(f"only {100 * outline['edge_share_after']:.0f} % of the robot's rendered outline lies on image edges (doubtful below {100 * outline['min_edge_share']:.0f} %)")
@@ -707,12 +719,21 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     `pixel_scale`: `OutlineConfig.pixel_scale`."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
-    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale, render_supersample=cfg.outline_supersample, supersample_rounds=cfg.outline_supersample_rounds, fine_loss_scale_px=cfg.outline_fine_loss_scale_px)
+    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale, render_supersample=cfg.outline_supersample, supersample_rounds=cfg.outline_supersample_rounds, fine_loss_scale_px=cfg.outline_fine_loss_scale_px, start_judge_within_px=cfg.outline_start_judge_within_px or None, trusted_edge_share=cfg.outline_trusted_edge_share)
     T, record = align_outline(episode, robot, T_keypoints, ocfg, agreement if cfg.outline_starts else None)
     before, after = agreement(T_keypoints, used), agreement(T, used)
     record["keypoint_agreement_before"], record["keypoint_agreement_after"] = round(before, 4), round(after, 4)
     record["max_agreement_loss"] = cfg.outline_max_agreement_loss
-    if record["kept"] and before - after > cfg.outline_max_agreement_loss:
+    # an outline on edges almost everywhere, in several configurations, by a fit that its own
+    # bootstrap pins down (a fit that slid far off onto texture does not: held-out syn_ep/1, 6 m)
+    determined = record.get("sigma_translation_m", np.inf) <= cfg.verdict_doubtful_m and record.get("sigma_rotation_deg", np.inf) <= cfg.verdict_doubtful_deg
+    trusted = record.get("frames", 0) >= ocfg.trusted_min_frames and record.get("edge_share_within_keep_px_after", 0.0) >= ocfg.trusted_edge_share and determined
+    record["trusted_edge_share"] = ocfg.trusted_edge_share
+    if record["kept"] and before - after > cfg.outline_max_agreement_loss and trusted:
+        # the keypoints disagree, but an outline that lies almost entirely on edges in several
+        # configurations is not a fit to clutter: the detections are what is wrong
+        record["trusted_over_keypoints"] = True
+    elif record["kept"] and before - after > cfg.outline_max_agreement_loss:
         # the outline found a pose the keypoints contradict (a wrong fit on a small or hidden
         # robot): the two cues disagree, the keypoint estimate is reported
         record["kept"], record["contradicts_keypoints"], record["T_cam_base_outline"] = False, True, T.tolist()

@@ -110,6 +110,19 @@ class OutlineConfig:
     # in clutter a wrong pose finds edges too, but it does not also explain the detections
     start_min_edge_gain: float = 0.02
     start_max_agreement_loss: float = 0.03
+    # the edge shares the starts are compared by count edges within this radius (px) of the
+    # outline, as the keep rule does (`keep_within_px`); None: within the final search radius
+    start_judge_within_px: float | None = 1.0
+    # An outline with at least this share of its samples on edges within `keep_within_px`, over at
+    # least `trusted_min_frames` configurations, is trusted over the detections: a start that
+    # reaches it needs no keypoint agreement to win, and an episode alignment that ends there is
+    # not dropped for contradicting the keypoints (`CalibrationConfig.outline_trusted_edge_share`).
+    # Over the briefly aligned starts of 46 episodes (panda_1 and 7 windows of it, 32 synthetic
+    # tuning and held-out episodes, 10 of `bench pose`; 654 starts) none of the 279 ending more
+    # than 100 mm off reached 0.88, and 100 of the 375 ending within 20 mm reached 0.95 (README,
+    # outline starts). Above 1: never.
+    trusted_edge_share: float = 0.95
+    trusted_min_frames: int = 3
     # the full alignment from a winner other than the keypoint estimate starts from its briefly
     # aligned pose, with the search radius starting here instead of at search_start_px
     start_search_px: float = 6.0
@@ -354,7 +367,7 @@ class OutlineAligner:
         m, total = self._matches(T, joints, gradients, intr, within_px, self.cfg.sample_step_px * s, self.cfg.min_edge)
         return len(m.points) / total if total else 0.0
 
-    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, rounds: int | None = None, uncertainty: bool = True, search_start_px: float | None = None, require_gain: bool = True, fine: bool = True) -> tuple[np.ndarray, dict]:
+    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, rounds: int | None = None, uncertainty: bool = True, search_start_px: float | None = None, require_gain: bool = True, fine: bool = True, share_within_px: float | None = None) -> tuple[np.ndarray, dict]:
         """Refine `T0 (4, 4)` on frames `images` (RGB `(H, W, 3)`, pinhole: undistorted) with
         joints `(F, J)`, in `rounds` rounds with the search radius shrinking from `search_start_px`
         (defaults: the config's); with `fine`, the last `supersample_rounds` on finer renders
@@ -363,7 +376,8 @@ class OutlineAligner:
         / after, the frame- and link-bootstrap 1-sigma (when `uncertainty`), whether the result
         was kept (with `require_gain` the share of samples with an edge within `keep_within_px`
         must not drop, and the record has it before / after; else only enough edges are needed),
-        seconds."""
+        with `share_within_px` (px at 320 px width) also the share after with an edge that near
+        (`edge_share_within_px_after`), seconds."""
         t0 = time.perf_counter()
         c = self.cfg
         rounds = c.rounds if rounds is None else rounds
@@ -393,6 +407,10 @@ class OutlineAligner:
             tight_after = self.edge_share(T, joints, grads, intr, keep_px)
             record["edge_share_within_keep_px_before"], record["edge_share_within_keep_px_after"] = round(tight_before, 4), round(tight_after, 4)
             gained = tight_after >= tight_before
+        elif uncertainty:  # a full alignment without the keep rule: its share at the keep radius still says how well it fits
+            record["edge_share_within_keep_px_after"] = round(self.edge_share(T, joints, grads, intr, keep_px), 4)
+        if share_within_px is not None:
+            record["edge_share_within_px_after"] = round(self.edge_share(T, joints, grads, intr, share_within_px * s), 4)
         kept = m is not None and len(m.points) >= 12 and gained
         record["kept"] = bool(kept)
         if kept and uncertainty:
@@ -533,17 +551,24 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
 
     def scored(desc: dict, T: np.ndarray) -> tuple[dict, np.ndarray]:
         """The start `T` aligned briefly, and its record."""
-        Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False, fine=False)
-        return {**desc, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False}, Ta
+        Ta, rec = aligner.align(T, joints, images, intr, rounds=c.start_rounds, uncertainty=False, require_gain=False, fine=False, share_within_px=c.start_judge_within_px)
+        r = {**desc, "edge_share": rec["edge_share_after"], "keypoint_agreement": round(float(keypoint_agreement(Ta)), 4), "chosen": False}
+        if c.start_judge_within_px is not None:
+            r["edge_share_within_judge_px"] = rec["edge_share_within_px_after"]
+        return r, Ta
+
+    judge = "edge_share" if c.start_judge_within_px is None else "edge_share_within_judge_px"
 
     def beats(r: dict, top: dict) -> bool:
         """More of the outline on edges than `top` by the margin, and the detections explained
         about as well as by the keypoint estimate."""
-        return r["edge_share"] >= top["edge_share"] + c.start_min_edge_gain and r["keypoint_agreement"] >= records[0]["keypoint_agreement"] - c.start_max_agreement_loss
+        agrees = r["keypoint_agreement"] >= records[0]["keypoint_agreement"] - c.start_max_agreement_loss
+        trusted = c.start_judge_within_px is not None and len(joints) >= c.trusted_min_frames and r[judge] >= c.trusted_edge_share
+        return r[judge] >= top[judge] + c.start_min_edge_gain and (agrees or trusted)
 
     records, poses = [], []
     for desc, T in start_poses(T0, centre, c.start_depth_scales, c.start_rotations_deg):
-        if records and records[0]["edge_share"] + c.start_min_edge_gain > 1.0:
+        if records and records[0][judge] + c.start_min_edge_gain > 1.0:
             # no other start can beat the keypoint estimate by the margin: a share is at most 1
             records.append({**desc, "skipped": "the keypoint estimate's outline already lies on edges", "chosen": False})
             poses.append(None)
@@ -552,7 +577,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
         records.append(r)
         poses.append(Ta)
     eligible = [k for k, r in enumerate(records[1:], 1) if "skipped" not in r and beats(r, records[0])]
-    best = max(eligible, key=lambda k: records[k]["edge_share"]) if eligible else 0
+    best = max(eligible, key=lambda k: records[k][judge]) if eligible else 0
     for _ in range(c.start_climb_steps if best and c.start_rotations_deg else 0):
         # another start won: turn on from it while that still gains edges (a local search over
         # the same turns, each judged against the keypoint estimate's agreement as above)
@@ -565,7 +590,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
         ok = [k for k in range(first, len(records)) if beats(records[k], top)]
         if not ok:
             break
-        best = max(ok, key=lambda k: records[k]["edge_share"])
+        best = max(ok, key=lambda k: records[k][judge])
     records[best]["chosen"] = True
     return records, poses[best]
 
