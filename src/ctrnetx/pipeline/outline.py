@@ -117,10 +117,10 @@ class OutlineConfig:
     # least `trusted_min_frames` configurations, is trusted over the detections: a start that
     # reaches it needs no keypoint agreement to win, and an episode alignment that ends there is
     # not dropped for contradicting the keypoints (`CalibrationConfig.outline_trusted_edge_share`).
-    # Over the briefly aligned starts of 46 episodes (panda_1 and 7 windows of it, 32 synthetic
-    # tuning and held-out episodes, 10 of `bench pose`; 654 starts) none of the 279 ending more
-    # than 100 mm off reached 0.88, and 100 of the 375 ending within 20 mm reached 0.95 (README,
-    # outline starts). Above 1: never.
+    # Over the briefly aligned starts of 48 episodes with at least 3 configurations (panda_1 and 6
+    # windows of it, 31 synthetic tuning and held-out episodes, 10 of `bench pose`; 720 starts)
+    # none of the 273 ending more than 100 mm off reached 0.88, and 91 of the 366 ending within
+    # 20 mm reached 0.95 (`bench/start_shares.py`; README, short recordings). Above 1: never.
     trusted_edge_share: float = 0.95
     trusted_min_frames: int = 3
     # the full alignment from a winner other than the keypoint estimate starts from its briefly
