@@ -535,9 +535,11 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
 
     Each start is aligned briefly (`start_rounds`) on `images` / `joints (F, J)` (a few
     configurations). A start other than `T0` wins only when its outline lies on edges clearly
-    more often than `T0`'s (`start_min_edge_gain`) while it explains the detections about as
+    more often than `T0`'s (`start_min_edge_gain`; edges within `start_judge_within_px` of the
+    outline, recorded as `edge_share_within_judge_px`) while it explains the detections about as
     well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
-    `start_max_agreement_loss` less); among those, the highest edge share wins. When the keypoint
+    `start_max_agreement_loss` less) or its share reaches `trusted_edge_share` over at least
+    `trusted_min_frames` configurations; among those, the highest share wins. When the keypoint
     estimate's share is within that margin of 1, no other start can win and the others are
     skipped (their records say so). When another start wins, the turns are tried again from its
     briefly aligned pose, up to `start_climb_steps` times, while one gains `start_min_edge_gain`
