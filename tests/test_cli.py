@@ -296,8 +296,9 @@ def test_an_adapted_calibration_reports_at_least_the_starting_models_uncertainty
 
 
 @pytest.mark.parametrize("start, words", [
-    ({"start": "depth x0.8", "depth_scale": 0.8}, "with its depth x0.8"),
-    ({"start": "turned -4 deg about camera y", "rotation_deg": -4.0, "axis": "y"}, "turned -4 deg about the camera's y axis"),
+    ({"start": "depth x0.8", "depth_scale": 0.8}, "the keypoint estimate with its depth x0.8"),
+    ({"start": "turned -4 deg about camera y", "rotation_deg": -4.0, "axis": "y"}, "the keypoint estimate turned -4 deg about the camera's y axis"),
+    ({"start": "single frames"}, "single frames' poses combined"),
 ])
 def test_the_console_names_whichever_outline_start_won(start, words, capsys):
     from ctrnetx.cli import _print_calibration
@@ -307,7 +308,7 @@ def test_the_console_names_whichever_outline_start_won(start, words, capsys):
     outline = {"starts": [first, won], "kept": True, "edge_share_before": 0.9, "edge_share_after": 0.95, "frames": 37, "moved_translation_m": 0.02, "moved_rotation_deg": 1.0, "seconds": 3.0}
     _print_calibration({"T_cam_base": np.eye(4).tolist(), "frames_used": 10, "frames_total": 10, "keypoints_used": 100, "reprojection_error_px": {"mean": 1.0}, "outline": outline})
     out = capsys.readouterr().out
-    assert f"started from the keypoint estimate {words}" in out
+    assert f"started from {words}" in out
     assert "93 % of its outline on edges vs 90 %" in out
 
 

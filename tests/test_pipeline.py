@@ -430,3 +430,30 @@ def test_an_outline_on_edges_everywhere_is_reported_although_the_keypoints_contr
     sigma["t"] = 0.001
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, outline_trusted_edge_share=1.01))
     assert cal.summary["outline"]["contradicts_keypoints"]
+
+
+def test_single_frames_give_the_episode_alignment_one_more_start(episode_dir, panda):
+    """Batch mode's outline starts include single mode's poses of one frame per configuration,
+    combined (`outline_frames_start`): from good detections that start lies near the truth; with
+    fewer than 3 frames that have keypoints there is none."""
+    from ctrnetx.pipeline.calibrate import _frames_start
+    from ctrnetx.pipeline.visibility import decide
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 0.5, 0.1)
+    cfg = CalibrationConfig(bootstrap=0)
+    kps = panda.keypoint_set("ctrnetx")
+    kp3d = panda.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "ctrnetx").numpy()
+    vis = decide("builtin", list(panda.part_names), det.part_prob, list(kps.parts), det.confidence, cfg.part_threshold, cfg.confidence_threshold)
+    w, h = ep.intrinsics.width, ep.intrinsics.height
+    thr = cfg.reprojection_threshold * np.hypot(w, h)
+    T = _frames_start(ep, panda, kps, kp3d, det, vis.keypoint_ok, ep.intrinsics.K, ep.distortion, w, h, thr, cfg, None)
+    assert T is not None and episode_errors(T, T_true, panda, ep.joints)["add_m"] < 0.01
+    few = vis.keypoint_ok.copy()
+    few[2:] = False
+    assert _frames_start(ep, panda, kps, kp3d, det, few, ep.intrinsics.K, ep.distortion, w, h, thr, cfg, None) is None
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
+    assert "single frames" in [r["start"] for r in cal.summary["outline"]["starts"]]
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, outline_frames_start=False))
+    assert "single frames" not in [r["start"] for r in cal.summary["outline"]["starts"]]

@@ -207,12 +207,14 @@ def _adapt_hint(res: dict) -> str | None:
 
 
 def _start_words(start: dict) -> str:
-    """How an outline start (`outline.start_poses`) differs from the keypoint estimate, in words."""
+    """Where an outline start came from (`outline.start_poses`, or single frames' poses), in words."""
+    if start["start"].startswith("single frames"):
+        return "single frames' poses combined" + start["start"][len("single frames"):]  # and any turns climbed from it
     if "depth_scale" in start:
-        return f"with its depth x{start['depth_scale']:g}"
+        return f"the keypoint estimate with its depth x{start['depth_scale']:g}"
     if "rotation_deg" in start:
-        return f"turned {start['rotation_deg']:+g} deg about the camera's {start['axis']} axis"
-    return f"({start['start']})"
+        return f"the keypoint estimate turned {start['rotation_deg']:+g} deg about the camera's {start['axis']} axis"
+    return f"the keypoint estimate ({start['start']})"
 
 
 def _print_calibration(res: dict) -> None:
@@ -237,7 +239,7 @@ def _print_calibration(res: dict) -> None:
         if chosen is not None and chosen is not o["starts"][0]:
             ref = o["starts"][0]
             key = "edge_share_within_judge_px" if "edge_share_within_judge_px" in chosen else "edge_share"  # the share the starts were compared by
-            typer.echo(f"outline: started from the keypoint estimate {_start_words(chosen)} (briefly aligned, {100 * chosen[key]:.0f} % of its outline on edges vs {100 * ref[key]:.0f} %, "
+            typer.echo(f"outline: started from {_start_words(chosen)} (briefly aligned, {100 * chosen[key]:.0f} % of its outline on edges vs {100 * ref[key]:.0f} %, "
                        f"keypoint agreement {100 * chosen['keypoint_agreement']:.0f} % vs {100 * ref['keypoint_agreement']:.0f} %)")
         if o["kept"]:
             typer.echo(f"outline: {100 * o['edge_share_before']:.0f} % -> {100 * o['edge_share_after']:.0f} % of the rendered outline on image edges in {o['frames']} configurations; "

@@ -74,6 +74,8 @@ class CalibrationConfig:
     # ... from the better of several starts (the keypoint estimate and depth-scaled variants,
     # `outline.choose_start`): a start far off in depth finds no edges to pull it back
     outline_starts: bool = True
+    # ... one of them single mode's poses of a few frames combined (`_frames_start`)
+    outline_frames_start: bool = True
     # render a configuration again only when the pose moved its last outline by more than this (px
     # at 320 px width; else re-project that render's outline points), `OutlineConfig.rerender_px`
     outline_rerender_px: float = 0.5
@@ -599,7 +601,12 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                     reprojects within the RANSAC radius."""
                     return keypoint_agreement(T, kp3d, det.uv, among, K, dist, thr)
 
-                T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, used, px_scale)
+                extra = []
+                if cfg.outline_starts and cfg.outline_frames_start:
+                    T_frames_start = _frames_start(episode, robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, px_scale)
+                    if T_frames_start is not None:
+                        extra = [({"start": "single frames"}, T_frames_start)]
+                T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, used, px_scale, extra)
         else:
             summary["reason"] = result.reason
     else:
@@ -709,7 +716,30 @@ def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dis
     return out
 
 
-def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, agreement, used: np.ndarray, pixel_scale: float | None = None) -> np.ndarray:
+def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:
+    """A start for the episode alignment from single frames: single mode's pose (PnP, then fitted to
+    the frame's outline and keypoints) of one frame per configuration the start choice uses,
+    combined (`combine_poses`); None with fewer than 3 frame poses."""
+    from types import SimpleNamespace
+
+    from ctrnetx.pipeline.outline import OutlineConfig, align_frames, representative_frames
+
+    ocfg = OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=pixel_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px)
+    frames = representative_frames(episode.joints, ocfg.start_frames)
+    sub = SimpleNamespace(uv=det.uv[frames], confidence=det.confidence[frames])
+    reasons: list = [None] * len(frames)
+    found = _frame_candidates(robot, kps, kp3d[frames], sub, selected[frames], K, dist, w, h, thr, cfg, reasons)
+    candidates: list = [[] for _ in range(len(episode))]
+    for i, c in zip(frames, found):
+        candidates[i] = c
+    if sum(bool(c) for c in candidates) < 3:
+        return None
+    _, poses, _, _ = align_frames(episode, robot, candidates, kp3d, det.uv, ocfg)
+    posed = [T for T in poses if T is not None]
+    return combine_poses(posed) if len(posed) >= 3 else None
+
+
+def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, agreement, used: np.ndarray, pixel_scale: float | None = None, extra_starts: list = ()) -> np.ndarray:
     """Refine the keypoint estimate on the robot's outline (`pipeline.outline`); records what it did
     in `summary["outline"]` (with the keypoint estimate) and returns the pose to report.
     `agreement(T, among=selected)`: share of the detections `among` that pose `T` explains; with
@@ -720,7 +750,7 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
     ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale, render_supersample=cfg.outline_supersample, supersample_rounds=cfg.outline_supersample_rounds, fine_loss_scale_px=cfg.outline_fine_loss_scale_px, start_judge_within_px=cfg.outline_start_judge_within_px or None, trusted_edge_share=cfg.outline_trusted_edge_share)
-    T, record = align_outline(episode, robot, T_keypoints, ocfg, agreement if cfg.outline_starts else None)
+    T, record = align_outline(episode, robot, T_keypoints, ocfg, agreement if cfg.outline_starts else None, extra_starts)
     before, after = agreement(T_keypoints, used), agreement(T, used)
     record["keypoint_agreement_before"], record["keypoint_agreement_after"] = round(before, 4), round(after, 4)
     record["max_agreement_loss"] = cfg.outline_max_agreement_loss

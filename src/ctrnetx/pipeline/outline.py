@@ -528,7 +528,7 @@ def start_poses(T0: np.ndarray, centre_base: np.ndarray, depth_scales, rotations
     return out
 
 
-def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, keypoint_agreement: Callable[[np.ndarray], float]) -> tuple[list[dict], np.ndarray]:
+def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, keypoint_agreement: Callable[[np.ndarray], float], extra_starts: list[tuple[dict, np.ndarray]] = ()) -> tuple[list[dict], np.ndarray]:
     """Where to start the alignment: the keypoint estimate `T0 (4, 4)` or, when it is clearly
     worse, one of its variants (`start_poses`: scaled in depth by `OutlineConfig.start_depth_scales`,
     turned by `start_rotations_deg`).
@@ -569,7 +569,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
         return r[judge] >= top[judge] + c.start_min_edge_gain and (agrees or trusted)
 
     records, poses = [], []
-    for desc, T in start_poses(T0, centre, c.start_depth_scales, c.start_rotations_deg):
+    for desc, T in start_poses(T0, centre, c.start_depth_scales, c.start_rotations_deg) + list(extra_starts):
         if records and records[0][judge] + c.start_min_edge_gain > 1.0:
             # no other start can beat the keypoint estimate by the margin: a share is at most 1
             records.append({**desc, "skipped": "the keypoint estimate's outline already lies on edges", "chosen": False})
@@ -597,7 +597,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     return records, poses[best]
 
 
-def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineConfig | None = None, keypoint_agreement: Callable[[np.ndarray], float] | None = None) -> tuple[np.ndarray, dict]:
+def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineConfig | None = None, keypoint_agreement: Callable[[np.ndarray], float] | None = None, extra_starts: list[tuple[dict, np.ndarray]] = ()) -> tuple[np.ndarray, dict]:
     """Refine the episode pose `T0 (4, 4)` on its distinct configurations (see module doc).
 
     With `keypoint_agreement` (pose -> share of the selected detections it reprojects near) and
@@ -614,7 +614,7 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
         other_start = False
         if keypoint_agreement is not None and (cfg.start_depth_scales or cfg.start_rotations_deg):
             few = representative_frames(episode.joints, cfg.start_frames)
-            starts, T_start = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few, size), intr, keypoint_agreement)
+            starts, T_start = choose_start(aligner, T0, episode.joints[few], episode_frames(episode, few, size), intr, keypoint_agreement, extra_starts)
             other_start = not starts[0]["chosen"]
         images = episode_frames(episode, frames, size)
         if other_start:
