@@ -361,7 +361,7 @@ def test_an_outline_fit_the_keypoints_contradict_is_dropped_and_called_doubtful(
     det, T_true = _oracle(ep, gt, panda, 0.3, 0.0)
     fitted = {}
 
-    def fake_align(episode, robot, T0, cfg=None, keypoint_agreement=None):
+    def fake_align(episode, robot, T0, cfg=None, keypoint_agreement=None, extra_starts=()):
         T = fitted["pose"](T0)
         return T, {"frames": 4, "edge_share_before": 0.9, "edge_share_after": 0.95, "points": 500, "kept": True, "sigma_translation_m": 0.001, "sigma_rotation_deg": 0.1}
 
@@ -406,7 +406,7 @@ def test_an_outline_on_edges_everywhere_is_reported_although_the_keypoints_contr
     turn[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(10.0), 0.0]))[0]
     frames, sigma = {"n": 4}, {"t": 0.001}
 
-    def fake_align(episode, robot, T0, cfg=None, keypoint_agreement=None):
+    def fake_align(episode, robot, T0, cfg=None, keypoint_agreement=None, extra_starts=()):
         return turn @ T0, {"frames": frames["n"], "edge_share_before": 0.9, "edge_share_after": 0.99, "edge_share_within_keep_px_after": 0.97, "points": 500, "kept": True,
                            "sigma_translation_m": sigma["t"], "sigma_rotation_deg": 0.1}
 
