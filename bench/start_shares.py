@@ -31,7 +31,7 @@ from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
 from ctrnetx.eval.metrics import add_error  # noqa: E402
 from ctrnetx.models.store import load_model  # noqa: E402
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, keypoint_agreement, outline_pixel_scale, resolve_config  # noqa: E402
-from ctrnetx.pipeline.outline import OutlineAligner, OutlineConfig, episode_frames, image_gradient, representative_frames, robot_centre, start_poses, working_view  # noqa: E402
+from ctrnetx.pipeline.outline import OutlineAligner, OutlineConfig, episode_frames, representative_frames, robot_centre, start_poses, working_view  # noqa: E402
 from ctrnetx.robot.spec import load_robot  # noqa: E402
 
 
@@ -66,12 +66,9 @@ def episode_starts(path: str, model, model_path: str | None, cache: str | None) 
     aligner = OutlineAligner(robot, ocfg)
     rows = []
     try:
-        s = aligner.pixel_scale(intr)
-        grads = [image_gradient(img, ocfg.image_blur_px * s) for img in images]
         for desc, T in start_poses(T0, robot_centre(robot, ep.joints[few]), ocfg.start_depth_scales, ocfg.start_rotations_deg):
-            Ta, rec = aligner.align(T, ep.joints[few], images, intr, rounds=ocfg.start_rounds, uncertainty=False, require_gain=False, fine=False)
-            near = aligner.edge_share(Ta, ep.joints[few], grads, intr, ocfg.keep_within_px * s)
-            rows.append({"start": desc["start"], "share_3px": rec["edge_share_after"], "share_1px": round(near, 4), "agreement": round(agreement(Ta), 4), "add_mm": round(add_mm(Ta), 1)})
+            Ta, rec = aligner.align(T, ep.joints[few], images, intr, rounds=ocfg.start_rounds, uncertainty=False, require_gain=False, fine=False, share_within_px=ocfg.keep_within_px)
+            rows.append({"start": desc["start"], "share_3px": rec["edge_share_after"], "share_1px": rec["edge_share_within_px_after"], "agreement": round(agreement(Ta), 4), "add_mm": round(add_mm(Ta), 1)})
     finally:
         aligner.close()
     return {"episode": episode_name(path), "configurations": len(few), "keypoint_estimate_add_mm": round(add_mm(T0), 1), "starts": rows}
@@ -98,7 +95,7 @@ def main() -> None:
               f"(1 px share {best['share_1px']:.3f}, 3 px {best['share_3px']:.3f}, agreement {best['agreement']:.3f})", flush=True)
         for s in r["starts"]:
             if r["configurations"] < OutlineConfig().trusted_min_frames:
-                continue
+                continue  # too few configurations to trust an outline at any share
             if s["add_mm"] > 100:
                 far.append((s["share_1px"], r["episode"], s["start"]))
             elif s["add_mm"] < 20:

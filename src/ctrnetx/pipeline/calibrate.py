@@ -757,7 +757,7 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     # an outline on edges almost everywhere, in several configurations, by a fit that its own
     # bootstrap pins down (a fit that slid far off onto texture does not: held-out syn_ep/1, 6 m)
     determined = record.get("sigma_translation_m", np.inf) <= cfg.verdict_doubtful_m and record.get("sigma_rotation_deg", np.inf) <= cfg.verdict_doubtful_deg
-    trusted = record.get("frames", 0) >= ocfg.trusted_min_frames and record.get("edge_share_within_keep_px_after", 0.0) >= ocfg.trusted_edge_share and determined
+    trusted = determined and ocfg.trusts(record.get("edge_share_within_keep_px_after", 0.0), record.get("frames", 0))
     record["trusted_edge_share"] = ocfg.trusted_edge_share
     if record["kept"] and before - after > cfg.outline_max_agreement_loss and trusted:
         # the keypoints disagree, but an outline that lies almost entirely on edges in several

@@ -156,6 +156,11 @@ class OutlineConfig:
     # took 195 s for panda_1's batch outline, while 640 px gave the same accuracy (README); 0: never
     max_view_width_px: float = 640.0
 
+    def trusts(self, share: float, configurations: int) -> bool:
+        """Whether an outline with `share` of its samples on edges near it (within the keep or
+        judge radius) over `configurations` joint configurations is trusted over the detections."""
+        return configurations >= self.trusted_min_frames and share >= self.trusted_edge_share
+
 
 def distinct_configurations(joints: np.ndarray, tol_rad: float = 1e-3) -> list[list[int]]:
     """Frames grouped by joint configuration `joints (T, J)` (rad): a group holds frames whose
@@ -565,7 +570,7 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
         """More of the outline on edges than `top` by the margin, and the detections explained
         about as well as by the keypoint estimate."""
         agrees = r["keypoint_agreement"] >= records[0]["keypoint_agreement"] - c.start_max_agreement_loss
-        trusted = c.start_judge_within_px is not None and len(joints) >= c.trusted_min_frames and r[judge] >= c.trusted_edge_share
+        trusted = c.start_judge_within_px is not None and c.trusts(r[judge], len(joints))
         return r[judge] >= top[judge] + c.start_min_edge_gain and (agrees or trusted)
 
     records, poses = [], []
