@@ -355,6 +355,40 @@ def test_the_keep_rule_counts_edges_at_the_alignments_precision(episode_dir, pan
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.5 * np.linalg.norm(T_off[:3, 3] - T_true[:3, 3])
 
 
+def test_a_single_frames_fit_is_kept_by_the_edges_close_to_its_outline(episode_dir, panda):
+    """A frame's pose 2 px to the side of the truth, its keypoints where the truth projects them:
+    within the final search radius (3 px) the fitted pose finds no more edges than the start, so
+    judged there the fit is thrown away; judged within `frame_judge_within_px` (1 px) it is kept,
+    and it lies closer to the truth."""
+    import torch
+
+    from ctrnetx.geometry.intrinsics import project_with_depth
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    f = len(ep) // 2
+    T_off = T_true.copy()
+    T_off[0, 3] += 2.0 * T_true[2, 3] / ep.intrinsics.fx  # about 2 px to the side
+    image = episode_frames(ep, [f])[0]
+    points = panda.keypoints(torch.as_tensor(ep.joints[f : f + 1], dtype=torch.float64), "dense").numpy()[0]
+    uv = project_with_depth(T_true, ep.intrinsics.K, points)[0]
+    results = {}
+    for judge in (1.0, None):
+        aligner = OutlineAligner(panda, OutlineConfig(frame_judge_within_px=judge))
+        try:
+            results[judge] = aligner.align_frame(T_off, ep.joints[f], image, ep.intrinsics, points, uv)
+        finally:
+            aligner.close()
+    T_fine, fine = results[1.0]
+    T_coarse, coarse = results[None]
+    assert abs(coarse["edge_share_after"] - coarse["edge_share_before"]) < OutlineConfig().frame_min_edge_gain
+    assert not coarse["kept"] and np.array_equal(T_coarse, T_off)
+    assert fine["kept"] and fine["judged_share_after"] >= fine["judged_share_before"] + 0.02
+    assert fine["edge_share_before"] == coarse["edge_share_before"]  # the verdict's share is the same either way
+    off = np.linalg.norm(T_off[:3, 3] - T_true[:3, 3])
+    assert np.linalg.norm(T_fine[:3, 3] - T_true[:3, 3]) < 0.5 * off
+
+
 def test_the_radius_and_the_outline_pixels_follow_the_view_the_network_saw(episode_dir, panda):
     """Detections made on crops half the image's size (a small robot's second pass) halve the
     RANSAC radius and the outline alignment's pixel settings; detections on the whole image keep

@@ -129,6 +129,11 @@ def calibrate_cmd(
         typer.echo(f"no overlays: {ov['skipped']}")
 
 
+def _within_words(px: float | None) -> str:
+    """' within N px' for the radius frame fits are judged in (px at 320 px width), '' for the final search radius."""
+    return f" within {px:g} px" if px else ""
+
+
 # share of synthetic frames in each batch of `calibrate --adapt`: the model is for this episode, so
 # fewer are mixed in than `selftrain` mixes in for models meant to serve other episodes; on panda_1
 # (a development choice) 7/8, 1/2 and 1/4 gave single-frame AUC 36.0, 41.0 and 46.9 in 3 rounds,
@@ -254,7 +259,7 @@ def _print_calibration(res: dict) -> None:
     if "frame_outline" in res:
         o = res["frame_outline"]
         typer.echo(f"outline: {o['frames_kept']} of {o['frames_with_pose']} frame poses refined on their own outline and keypoints "
-                   f"(kept where at least {100 * o['min_edge_gain']:.0f} % more of the outline lies on edges; {o['seconds']:.1f} s)")
+                   f"(kept where at least {100 * o['min_edge_gain']:.0f} % more of the outline lies on edges{_within_words(o.get('judge_within_px'))}; {o['seconds']:.1f} s)")
         others = {k: n for k, n in o.get("chosen", {}).items() if k != "all keypoints"}
         if others:
             typer.echo("outline: " + ", ".join(f"{n} frame poses rest on the keypoints {k}" for k, n in others.items()) + " (their outline lay better on edges than with all keypoints)")

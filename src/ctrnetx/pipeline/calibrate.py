@@ -106,6 +106,10 @@ class CalibrationConfig:
     # ... with this soft-L1 scale (px) of the point-to-edge distance (`OutlineConfig.fine_loss_scale_px`;
     # single mode's frame fits use it in their last rounds too)
     outline_fine_loss_scale_px: float = 0.7
+    # single mode (and the batch start from single frames): a frame's fit is kept, and its
+    # candidates compared, by the share of its outline with an edge within this radius (px at 320
+    # px width; `OutlineConfig.frame_judge_within_px`); 0: within the final search radius (3 px)
+    outline_frame_judge_within_px: float = 1.0
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -615,9 +619,9 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         T_frames = [c[0][1] if c else None for c in candidates]
         shares: list[float | None] = [None] * len(episode)
         if cfg.outline and any(candidates):
-            from ctrnetx.pipeline.outline import OutlineConfig, align_frames
+            from ctrnetx.pipeline.outline import align_frames
 
-            chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=px_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px), progress)
+            chosen, T_frames, summary["frame_outline"], shares = align_frames(episode, robot, candidates, kp3d, det.uv, frame_outline_config(cfg, px_scale), progress)
         frame_sources = [None] * len(episode)
         for i, j in enumerate(chosen):
             if j is not None:
@@ -716,15 +720,24 @@ def _frame_candidates(robot: Robot, kps, kp3d, det: Detections, selected, K, dis
     return out
 
 
+def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
+    """The `OutlineConfig` of single frames' fits (single mode, and the batch start from single
+    frames) that `cfg` asks for."""
+    from ctrnetx.pipeline.outline import OutlineConfig
+
+    return OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=pixel_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px,
+                         frame_judge_within_px=cfg.outline_frame_judge_within_px or None)
+
+
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:
     """A start for the episode alignment from single frames: single mode's pose (PnP, then fitted to
     the frame's outline and keypoints) of one frame per configuration the start choice uses,
     combined (`combine_poses`); None with fewer than 3 frame poses."""
     from types import SimpleNamespace
 
-    from ctrnetx.pipeline.outline import OutlineConfig, align_frames, representative_frames
+    from ctrnetx.pipeline.outline import align_frames, representative_frames
 
-    ocfg = OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=pixel_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px)
+    ocfg = frame_outline_config(cfg, pixel_scale)
     frames = representative_frames(episode.joints, ocfg.start_frames)
     sub = SimpleNamespace(uv=det.uv[frames], confidence=det.confidence[frames])
     reasons: list = [None] * len(frames)

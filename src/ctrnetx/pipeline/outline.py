@@ -142,6 +142,15 @@ class OutlineConfig:
     # fine_loss_scale_px instead of loss_scale_px, as the episode alignment's last rounds do
     # (single-frame AUC on panda_1 53.6 -> 55.3, on the 16 tuning episodes 55.7 -> 56.7; README)
     frame_fine_rounds: int = 3
+    # a frame's fit is kept, and its candidates compared, by the share of the outline with an edge
+    # within this radius (px), as the episode alignment's keep rule and start choice count
+    # (`keep_within_px`, `start_judge_within_px`): within the final search radius (3 px) a PnP
+    # pose a pixel or two off already has most of its outline "on edges", so a fit that brings it
+    # onto them gains too little to be kept. None: within the final search radius. The frame's
+    # verdict still reads the share within the final radius (its thresholds were chosen on it).
+    # Single-frame AUC: 16 tuning episodes 56.7 -> 61.5, 16 held-out 48.0 -> 52.7, panda_1
+    # 55.3 -> 55.7 (README, single frames)
+    frame_judge_within_px: float | None = 1.0
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
     # panda_1 and the tuning and held-out synthetic episodes, README): for smaller moves the same
@@ -433,14 +442,22 @@ class OutlineAligner:
         `q (J,)` joints, `image (H, W, 3)` RGB (pinhole: undistorted), `points (N, 3)` the
         keypoints (base frame, m) the frame's PnP used and their detections `uv (N, 2)` px.
         The last `frame_fine_rounds` rounds use the soft-L1 scale `fine_loss_scale_px`.
-        Returns the pose and a record: the share of the outline on edges at `T0` and after,
-        and whether the fit was kept (at least `frame_min_edge_gain` more on edges; else, or
-        when fewer than 12 outline points find an edge, `T0` itself is returned)."""
+        Returns the pose and a record: the share of the outline on edges within the final search
+        radius at `T0` and after (`edge_share_*`), the same within `frame_judge_within_px`
+        (`judged_share_*`), and whether the fit was kept (at least `frame_min_edge_gain` more of
+        the judged share; else, or when fewer than 12 outline points find an edge, `T0` itself is
+        returned)."""
         c = self.cfg
         s = self.pixel_scale(intr)
         grad = [image_gradient(image, c.image_blur_px * s)]
         final_px = c.search_end_px * s
-        before = self.edge_share(T0, q[None], grad, intr, final_px)
+        judge_px = None if c.frame_judge_within_px is None else c.frame_judge_within_px * s
+
+        def shares(T: np.ndarray) -> tuple[float, float]:
+            at_final = self.edge_share(T, q[None], grad, intr, final_px)
+            return at_final, (at_final if judge_px is None else self.edge_share(T, q[None], grad, intr, judge_px))
+
+        before, judged_before = shares(T0)
         T = T0.copy()
         fitted = False
         for k in range(c.frame_rounds):
@@ -451,9 +468,9 @@ class OutlineAligner:
             loss_px = (c.fine_loss_scale_px if k >= c.frame_rounds - c.frame_fine_rounds else c.loss_scale_px) * s
             T = _solve_with_keypoints(T, m, intr.K, loss_px, points, uv, c.frame_keypoint_scale_px * s, c.frame_keypoint_weight)
             fitted = True
-        after = self.edge_share(T, q[None], grad, intr, final_px) if fitted else before
-        kept = fitted and after >= before + c.frame_min_edge_gain
-        return (T if kept else T0), {"edge_share_before": before, "edge_share_after": after, "kept": kept}
+        after, judged_after = shares(T) if fitted else (before, judged_before)
+        kept = fitted and judged_after >= judged_before + c.frame_min_edge_gain
+        return (T if kept else T0), {"edge_share_before": before, "edge_share_after": after, "judged_share_before": judged_before, "judged_share_after": judged_after, "kept": kept}
 
     def _bootstrap(self, T: np.ndarray, m: _Matches, K: np.ndarray, scale_px: float) -> dict:
         """Spread (translation m, rotation deg) of the last solve when its correspondences are
@@ -649,16 +666,17 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
 def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str, np.ndarray, np.ndarray]]], points: np.ndarray, uv: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[int | None], list[np.ndarray | None], dict, list[float | None]]:
     """Single-frame mode: refine each frame's candidate poses on its own outline and the keypoints
     each rests on (`OutlineAligner.align_frame`), and keep the candidate with most of its outline
-    on image edges (the first on a tie).
+    on image edges within `cfg.frame_judge_within_px` (the first on a tie).
 
     `candidates[i]`: frame i's candidates `(label, T (4, 4), used (K,))`, a pose and the keypoints
     its PnP used; empty where PnP gave none. `points (T, K, 3)` keypoints in the base frame (m),
     `uv (T, K, 2)` detections (px). Returns per frame the index of the chosen candidate and its
     pose (None without candidates), a record (frames with a pose, frames whose fit was kept, the
-    median share of the outline on edges before / after (kept frames), how often each label won,
-    candidates fitted (a frame stops at a candidate with all of its outline on edges: none after
-    it could win), renders, seconds) and each frame's share of the outline on edges at its
-    returned pose."""
+    median share of the outline on edges within the final search radius before / after (kept
+    frames), the judge radius, how often each label won, candidates fitted (a frame stops at a
+    candidate with all of its outline on edges within the judge radius: none after it could win),
+    renders, seconds) and each frame's share of the outline on edges within the final search
+    radius at its returned pose (what the frame's verdict reads)."""
     from tqdm import tqdm
 
     cfg = cfg or OutlineConfig()
@@ -688,19 +706,20 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
             for j, (label, T0, used) in enumerate(candidates[i]):
                 T, rec = aligner.align_frame(T0, episode.joints[i], image, intr, points[i][used], uv[i][used])
                 fits += 1
+                judged = float(rec["judged_share_after"] if rec["kept"] else rec["judged_share_before"])
                 share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
-                if best is None or share > best[0]:
-                    best = (share, j, T, rec)
-                if share >= 1.0:
+                if best is None or judged > best[0]:
+                    best = (judged, j, T, rec, share)
+                if judged >= 1.0:
                     break  # no later candidate can have more of its outline on edges (ties keep the first)
-            shares[i], chosen[i], out[i], rec = best
+            _, chosen[i], out[i], rec, shares[i] = best
             label = candidates[i][chosen[i]][0]
             wins[label] = wins.get(label, 0) + 1
             records.append(rec)
     finally:
         aligner.close()
     kept = [r for r in records if r["kept"]]
-    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "chosen": wins, "candidates_fitted": fits, "renders": aligner.renders}
+    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "judge_within_px": cfg.frame_judge_within_px, "chosen": wins, "candidates_fitted": fits, "renders": aligner.renders}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
