@@ -501,6 +501,39 @@ def _walked_px(T, T_true, K, X):
     return float(np.linalg.norm(project_with_depth(T, K, X)[0] - project_with_depth(T_true, K, X)[0], axis=1).mean())
 
 
+def test_a_single_frames_last_rounds_on_finer_renders_stay_on_the_true_boundary(episode_dir, panda):
+    """A frame's fit started at the true pose, against an image whose only edge is the robot's
+    boundary drawn with sub-pixel accuracy (a render 8 times finer, averaged down), without
+    keypoints: with its last rounds on renders twice as fine as the image it walks less far from
+    the truth than on the image's own pixels."""
+    import cv2
+    import torch
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    intr = ep.intrinsics
+    f = len(ep) // 2
+    probe = OutlineAligner(panda, OutlineConfig(ignore_tool=False))
+    try:
+        probe.renderer.set_joints(ep.joints[f])
+        seg = probe.renderer.render(intr.scaled(8), T_true, rgb=False).seg
+    finally:
+        probe.close()
+    cover = cv2.resize((seg >= 0).astype(np.float32), (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+    image = np.repeat((40 + 180 * cover)[..., None], 3, axis=2).astype(np.uint8)
+    points = panda.keypoints(torch.as_tensor(ep.joints[f : f + 1], dtype=torch.float64), "dream").numpy()[0]
+    walked = {}
+    for rounds in (0, 3):
+        aligner = OutlineAligner(panda, OutlineConfig(ignore_tool=False, image_blur_px=0.0, frame_supersample_rounds=rounds, frame_keypoint_weight=0.0, frame_min_edge_gain=-1.0))
+        try:
+            T, record = aligner.align_frame(T_true, ep.joints[f], image, intr, np.zeros((0, 3)), np.zeros((0, 2)))
+        finally:
+            aligner.close()
+        assert record["kept"]
+        walked[rounds] = _walked_px(T, T_true, intr.K, points)
+    assert walked[3] < 0.7 * walked[0], walked  # 0.028 against 0.088 px when written
+
+
 def test_a_tighter_loss_in_the_fine_rounds_lets_stray_edges_pull_less(episode_dir, panda):
     """Against the robot's boundary plus blobs of clutter beside it (edges that disagree with the
     rest), the alignment started at the true pose walks less far when its last rounds use a

@@ -110,6 +110,10 @@ class CalibrationConfig:
     # candidates compared, by the share of its outline with an edge within this radius (px at 320
     # px width; `OutlineConfig.frame_judge_within_px`); 0: within the final search radius (3 px)
     outline_frame_judge_within_px: float = 1.0
+    # ... and the last this many of a frame's 8 fit rounds take its outline from renders
+    # `outline_supersample` times finer than the image (`OutlineConfig.frame_supersample_rounds`;
+    # off: better on synthetic episodes, worse on real footage, error budget)
+    outline_frame_supersample_rounds: int = 0
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -726,7 +730,7 @@ def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
     from ctrnetx.pipeline.outline import OutlineConfig
 
     return OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=pixel_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px,
-                         frame_judge_within_px=cfg.outline_frame_judge_within_px or None)
+                         frame_judge_within_px=cfg.outline_frame_judge_within_px or None, render_supersample=cfg.outline_supersample, frame_supersample_rounds=cfg.outline_frame_supersample_rounds)
 
 
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:

@@ -151,6 +151,13 @@ class OutlineConfig:
     # Single-frame AUC: 16 tuning episodes 56.7 -> 61.5, 16 held-out 48.0 -> 52.7, panda_1
     # 55.3 -> 55.7 (README, single frames)
     frame_judge_within_px: float | None = 1.0
+    # the last frame_supersample_rounds of a frame's rounds take its outline from renders
+    # `render_supersample` times finer than the image, as the episode alignment's last rounds do
+    # (`supersample_rounds`). Off: 3 rounds raised single-frame AUC on synthetic episodes (16
+    # tuning 61.5 -> 62.4, 16 held-out 52.7 -> 54.6, `bench pose` full views 78.2 -> 80.0) and
+    # lowered it on real footage (panda_1 55.7 -> 55.3, its windows 56.1 -> 55.7; error budget):
+    # the synthetic episodes are rendered with the meshes the outline uses, the real robot is not
+    frame_supersample_rounds: int = 0
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
     # panda_1 and the tuning and held-out synthetic episodes, README): for smaller moves the same
@@ -441,7 +448,8 @@ class OutlineAligner:
 
         `q (J,)` joints, `image (H, W, 3)` RGB (pinhole: undistorted), `points (N, 3)` the
         keypoints (base frame, m) the frame's PnP used and their detections `uv (N, 2)` px.
-        The last `frame_fine_rounds` rounds use the soft-L1 scale `fine_loss_scale_px`.
+        The last `frame_fine_rounds` rounds use the soft-L1 scale `fine_loss_scale_px`, the last
+        `frame_supersample_rounds` renders `render_supersample` times finer than the image.
         Returns the pose and a record: the share of the outline on edges within the final search
         radius at `T0` and after (`edge_share_*`), the same within `frame_judge_within_px`
         (`judged_share_*`), and whether the fit was kept (at least `frame_min_edge_gain` more of
@@ -462,7 +470,8 @@ class OutlineAligner:
         fitted = False
         for k in range(c.frame_rounds):
             radius = (c.frame_search_start_px + (c.search_end_px - c.frame_search_start_px) * k / max(1, c.frame_rounds - 1)) * s
-            m, _ = self._matches(T, q[None], grad, intr, radius, c.sample_step_px * s, c.min_edge)
+            ss = c.render_supersample if k >= c.frame_rounds - c.frame_supersample_rounds else 1
+            m, _ = self._matches(T, q[None], grad, intr, radius, c.sample_step_px * s, c.min_edge, ss)
             if len(m.points) < 12:
                 break
             loss_px = (c.fine_loss_scale_px if k >= c.frame_rounds - c.frame_fine_rounds else c.loss_scale_px) * s
