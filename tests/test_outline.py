@@ -593,3 +593,37 @@ def test_a_single_frames_last_rounds_use_the_tighter_loss(episode_dir, panda):
     _, T_none = walked(0.7, 0)
     assert tight < 0.9 * loose, (tight, loose)  # 0.20 against 0.26 px when written
     np.testing.assert_allclose(T_none, T_loose, atol=1e-9)
+
+
+def test_a_winning_keypoint_estimate_is_also_refined_from_its_brief_alignment(episode_dir, panda):
+    """With `keypoint_start_from_brief`, a winning keypoint estimate's brief alignment is also
+    refined on all configurations (as any other winner is) and kept unless the alignment from
+    the estimate itself reprojects clearly more of the detections; the keep rule still compares
+    with the keypoint estimate: flat images keep nothing and give that estimate back."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = _moved(T_true, 0.5, 0.01)
+    agreement = _true_keypoint_agreement(panda, ep, T_true)
+    records = {}
+    for name, changes in {"off": {"keypoint_start_from_brief": False}, "on": {}, "margin below any gain": {"start_max_agreement_loss": -1.0}}.items():
+        T, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, rounds=8, **changes), agreement)
+        records[name] = record
+        assert record["start"] == "keypoints" and record["kept"]
+        assert episode_errors(T, T_true, panda, ep.joints)["add_m"] < 0.006
+    assert records["off"]["full_alignment_from"] == "keypoint estimate" and "full_alignment_agreement" not in records["off"]
+    # both alignments end on the robot and explain the detections alike: the brief one's wins
+    assert records["on"]["full_alignment_from"] == "brief alignment of the start"
+    both = records["on"]["full_alignment_agreement"]
+    assert abs(both["keypoint estimate"] - both["brief alignment of the start"]) < 0.03
+    # a margin no agreement can clear: the alignment from the estimate itself is kept
+    assert records["margin below any gain"]["full_alignment_from"] == "keypoint estimate"
+    # the shares before are the keypoint estimate's either way
+    assert records["on"]["edge_share_before"] == records["off"]["edge_share_before"]
+    frames = representative_frames(ep.joints, 40)
+    flat = [np.full_like(img, 128) for img in episode_frames(ep, frames)]
+    aligner = OutlineAligner(panda, OutlineConfig(bootstrap=0))
+    try:
+        T, record = aligner.align(T_true, ep.joints[frames], flat, ep.intrinsics, uncertainty=False, gain_over=T0)
+    finally:
+        aligner.close()
+    assert not record["kept"] and np.array_equal(T, T0)

@@ -106,6 +106,10 @@ class CalibrationConfig:
     # ... with this soft-L1 scale (px) of the point-to-edge distance (`OutlineConfig.fine_loss_scale_px`;
     # single mode's frame fits use it in their last rounds too)
     outline_fine_loss_scale_px: float = 0.7
+    # when the keypoint estimate wins the start, its brief alignment is also refined on all
+    # configurations, in the narrower search other winners get, and kept unless the alignment
+    # from the estimate itself explains clearly more detections (`OutlineConfig.keypoint_start_from_brief`)
+    outline_keypoint_start_from_brief: bool = True
     # single mode (and the batch start from single frames): a frame's fit is kept, and its
     # candidates compared, by the share of its outline with an edge within this radius (px at 320
     # px width; `OutlineConfig.frame_judge_within_px`); 0: within the final search radius (3 px)
@@ -766,7 +770,7 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
     `pixel_scale`: `OutlineConfig.pixel_scale`."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
-    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale, render_supersample=cfg.outline_supersample, supersample_rounds=cfg.outline_supersample_rounds, fine_loss_scale_px=cfg.outline_fine_loss_scale_px, start_judge_within_px=cfg.outline_start_judge_within_px or None, trusted_edge_share=cfg.outline_trusted_edge_share)
+    ocfg = OutlineConfig(rounds=cfg.outline_rounds, ignore_tool=cfg.outline_ignore_tool, bootstrap=cfg.bootstrap, rerender_px=cfg.outline_rerender_px, start_rotations_deg=tuple(cfg.outline_start_rotations_deg), keep_within_px=cfg.outline_keep_within_px, pixel_scale=pixel_scale, render_supersample=cfg.outline_supersample, supersample_rounds=cfg.outline_supersample_rounds, fine_loss_scale_px=cfg.outline_fine_loss_scale_px, start_judge_within_px=cfg.outline_start_judge_within_px or None, trusted_edge_share=cfg.outline_trusted_edge_share, keypoint_start_from_brief=cfg.outline_keypoint_start_from_brief)
     T, record = align_outline(episode, robot, T_keypoints, ocfg, agreement if cfg.outline_starts else None, extra_starts)
     before, after = agreement(T_keypoints, used), agreement(T, used)
     record["keypoint_agreement_before"], record["keypoint_agreement_after"] = round(before, 4), round(after, 4)

@@ -126,6 +126,11 @@ class OutlineConfig:
     # the full alignment from a winner other than the keypoint estimate starts from its briefly
     # aligned pose, with the search radius starting here instead of at search_start_px
     start_search_px: float = 6.0
+    # ... and when the keypoint estimate wins, its brief alignment is refined so too, beside the
+    # full alignment from the estimate itself (search radius from search_start_px), and wins
+    # unless that one reprojects more than start_max_agreement_loss more of the detections
+    # (both kept only with no fewer edges than the estimate); False: from the estimate only
+    keypoint_start_from_brief: bool = True
     # Single frames (`align_frames`): one configuration's outline alone does not hold a pose
     # against clutter, so each frame's pose is fitted to its outline and its keypoints together,
     # in frame_rounds rounds with the search radius shrinking from frame_search_start_px; each
@@ -388,7 +393,7 @@ class OutlineAligner:
         m, total = self._matches(T, joints, gradients, intr, within_px, self.cfg.sample_step_px * s, self.cfg.min_edge)
         return len(m.points) / total if total else 0.0
 
-    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, rounds: int | None = None, uncertainty: bool = True, search_start_px: float | None = None, require_gain: bool = True, fine: bool = True, share_within_px: float | None = None) -> tuple[np.ndarray, dict]:
+    def align(self, T0: np.ndarray, joints: np.ndarray, images: list[np.ndarray], intr: Intrinsics, rounds: int | None = None, uncertainty: bool = True, search_start_px: float | None = None, require_gain: bool = True, fine: bool = True, share_within_px: float | None = None, gain_over: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
         """Refine `T0 (4, 4)` on frames `images` (RGB `(H, W, 3)`, pinhole: undistorted) with
         joints `(F, J)`, in `rounds` rounds with the search radius shrinking from `search_start_px`
         (defaults: the config's); with `fine`, the last `supersample_rounds` on finer renders
@@ -398,7 +403,9 @@ class OutlineAligner:
         was kept (with `require_gain` the share of samples with an edge within `keep_within_px`
         must not drop, and the record has it before / after; else only enough edges are needed),
         with `share_within_px` (px at 320 px width) also the share after with an edge that near
-        (`edge_share_within_px_after`), seconds."""
+        (`edge_share_within_px_after`), seconds. With `gain_over (4, 4)`, the shares before (and
+        the keep rule's) are that pose's instead of `T0`'s, and the pose returned when the
+        result is not kept."""
         t0 = time.perf_counter()
         c = self.cfg
         rounds = c.rounds if rounds is None else rounds
@@ -406,9 +413,10 @@ class OutlineAligner:
         s = self.pixel_scale(intr)
         grads = [image_gradient(img, c.image_blur_px * s) for img in images]
         final_px = c.search_end_px * s
-        before = self.edge_share(T0, joints, grads, intr, final_px) if require_gain or uncertainty else float("nan")
+        T_ref = T0 if gain_over is None else gain_over
+        before = self.edge_share(T_ref, joints, grads, intr, final_px) if require_gain or uncertainty else float("nan")
         keep_px = c.keep_within_px * s
-        tight_before = self.edge_share(T0, joints, grads, intr, keep_px) if require_gain else float("nan")
+        tight_before = self.edge_share(T_ref, joints, grads, intr, keep_px) if require_gain else float("nan")
         T = T0.copy()
         m = None
         fine_from = rounds - min(rounds, max(0, c.supersample_rounds)) if fine else rounds
@@ -441,7 +449,7 @@ class OutlineAligner:
                 if spread:
                     record[f"sigma_{unit}"] = float(c.sigma_scale * np.sqrt(np.sum(np.square(spread))))
         record["seconds"] = round(time.perf_counter() - t0, 2)
-        return (T if kept else T0), record
+        return (T if kept else T_ref), record
 
     def align_frame(self, T0: np.ndarray, q: np.ndarray, image: np.ndarray, intr: Intrinsics, points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, dict]:
         """Refine one frame's pose `T0 (4, 4)` on its outline and its keypoints together.
@@ -658,6 +666,21 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
                 for r in starts:
                     r["chosen"] = r is starts[0]
             T, record = aligner.align(T0, episode.joints[frames], images, intr)
+            record["full_alignment_from"] = "keypoint estimate"
+            if starts is not None and not other_start and cfg.keypoint_start_from_brief:
+                # the keypoint estimate won and was aligned briefly too: refine that as well, in
+                # the narrower search, and keep it unless the alignment from the estimate itself
+                # explains clearly more of the detections (a wider search on many configurations
+                # can stop short of the outline's optimum; a brief alignment on a few can end in
+                # a wrong basin, which the detections then contradict)
+                T_b, rec_b = aligner.align(T_start, episode.joints[frames], images, intr, search_start_px=cfg.start_search_px, gain_over=T0)
+                agreement = {"keypoint estimate": round(float(keypoint_agreement(T)), 4), "brief alignment of the start": round(float(keypoint_agreement(T_b)), 4)}
+                if rec_b["kept"] and (not record["kept"] or agreement["keypoint estimate"] <= agreement["brief alignment of the start"] + cfg.start_max_agreement_loss):
+                    T, record = T_b, rec_b
+                    record["full_alignment_from"] = "brief alignment of the start"
+                record["full_alignment_agreement"] = agreement
+        else:
+            record["full_alignment_from"] = "brief alignment of the start"
         if starts is not None:
             record["starts"] = starts
             record["start"] = next(r["start"] for r in starts if r["chosen"])
