@@ -585,8 +585,8 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     over the current winner (with the same agreement rule); those records are named
     "WINNER, then TURN". Returns one
     record per start (the keypoint estimate first; `chosen` marks the winner) and the winner's
-    briefly aligned pose (unused when the keypoint estimate wins: its full alignment starts
-    from `T0` itself)."""
+    briefly aligned pose (when the keypoint estimate wins, its full alignment starts from `T0`
+    and, with `keypoint_start_from_brief`, from this pose too: `align_outline`)."""
     c = aligner.cfg
     centre = robot_centre(aligner.robot, joints)
 
@@ -641,7 +641,9 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
 
     With `keypoint_agreement` (pose -> share of the selected detections it reprojects near) and
     `cfg.start_depth_scales`, the start is chosen first (`choose_start`); the record then lists
-    the starts under "starts"."""
+    the starts under "starts", and says where the full alignment started
+    ("full_alignment_from"; with both of a winning keypoint estimate's, their agreements under
+    "full_alignment_agreement")."""
     cfg = cfg or OutlineConfig()
     t0 = time.perf_counter()
     frames = representative_frames(episode.joints, cfg.max_frames)
