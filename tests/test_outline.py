@@ -596,17 +596,19 @@ def test_a_single_frames_last_rounds_use_the_tighter_loss(episode_dir, panda):
 
 
 def test_a_winning_keypoint_estimate_is_also_refined_from_its_brief_alignment(episode_dir, panda):
-    """With `keypoint_start_from_brief`, a winning keypoint estimate's brief alignment is also
-    refined on all configurations (as any other winner is) and kept unless the alignment from
-    the estimate itself reprojects clearly more of the detections; the keep rule still compares
-    with the keypoint estimate: flat images keep nothing and give that estimate back."""
+    """With `keypoint_start_from_brief`, a winning keypoint estimate's brief alignment (on fewer
+    configurations than the episode's) is also refined on all of them (as any other winner is)
+    and kept unless the alignment from the estimate itself reprojects clearly more of the
+    detections; the keep rule still compares with the keypoint estimate: flat images keep
+    nothing and give that estimate back."""
     ep = load_episode(episode_dir, panda.joint_names)
     T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
     T0 = _moved(T_true, 0.5, 0.01)
     agreement = _true_keypoint_agreement(panda, ep, T_true)
     records = {}
-    for name, changes in {"off": {"keypoint_start_from_brief": False}, "on": {}, "margin below any gain": {"start_max_agreement_loss": -1.0}}.items():
-        T, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, rounds=8, **changes), agreement)
+    variants = {"off": {"keypoint_start_from_brief": False}, "on": {}, "margin below any gain": {"start_max_agreement_loss": -1.0}, "brief on all configurations": {"start_frames": 40}}
+    for name, changes in variants.items():
+        T, record = align_outline(ep, panda, T0, OutlineConfig(bootstrap=0, rounds=8, **{"start_frames": 4, **changes}), agreement)
         records[name] = record
         assert record["start"] == "keypoints" and record["kept"]
         assert episode_errors(T, T_true, panda, ep.joints)["add_m"] < 0.006
@@ -617,6 +619,10 @@ def test_a_winning_keypoint_estimate_is_also_refined_from_its_brief_alignment(ep
     assert abs(both["keypoint estimate"] - both["brief alignment of the start"]) < 0.03
     # a margin no agreement can clear: the alignment from the estimate itself is kept
     assert records["margin below any gain"]["full_alignment_from"] == "keypoint estimate"
+    # a brief alignment that saw every configuration already: nothing to refine it on
+    assert 4 < len(distinct_configurations(ep.joints)) <= 40
+    assert records["brief on all configurations"]["full_alignment_from"] == "keypoint estimate"
+    assert "full_alignment_agreement" not in records["brief on all configurations"]
     # the shares before are the keypoint estimate's either way
     assert records["on"]["edge_share_before"] == records["off"]["edge_share_before"]
     frames = representative_frames(ep.joints, 40)

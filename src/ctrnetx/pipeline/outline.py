@@ -126,8 +126,9 @@ class OutlineConfig:
     # the full alignment from a winner other than the keypoint estimate starts from its briefly
     # aligned pose, with the search radius starting here instead of at search_start_px
     start_search_px: float = 6.0
-    # ... and when the keypoint estimate wins, its brief alignment is refined so too, beside the
-    # full alignment from the estimate itself (search radius from search_start_px), and wins
+    # ... and when the keypoint estimate wins, its brief alignment (where it saw fewer
+    # configurations than the episode has) is refined so too, beside the full alignment from
+    # the estimate itself (search radius from search_start_px), and wins
     # unless that one reprojects more than start_max_agreement_loss more of the detections
     # (both kept only with no fewer edges than the estimate); False: from the estimate only
     keypoint_start_from_brief: bool = True
@@ -669,12 +670,12 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
                     r["chosen"] = r is starts[0]
             T, record = aligner.align(T0, episode.joints[frames], images, intr)
             record["full_alignment_from"] = "keypoint estimate"
-            if starts is not None and not other_start and cfg.keypoint_start_from_brief:
-                # the keypoint estimate won and was aligned briefly too: refine that as well, in
-                # the narrower search, and keep it unless the alignment from the estimate itself
-                # explains clearly more of the detections (a wider search on many configurations
-                # can stop short of the outline's optimum; a brief alignment on a few can end in
-                # a wrong basin, which the detections then contradict)
+            if starts is not None and not other_start and cfg.keypoint_start_from_brief and len(few) < len(frames):
+                # the keypoint estimate won and was aligned briefly too, on fewer configurations:
+                # refine that as well, in the narrower search, and keep it unless the alignment
+                # from the estimate itself explains clearly more of the detections (a wider search
+                # on many configurations can stop short of the outline's optimum; a brief alignment
+                # on a few can end in a wrong basin, which the detections then contradict)
                 T_b, rec_b = aligner.align(T_start, episode.joints[frames], images, intr, search_start_px=cfg.start_search_px, gain_over=T0)
                 agreement = {"keypoint estimate": round(float(keypoint_agreement(T)), 4), "brief alignment of the start": round(float(keypoint_agreement(T_b)), 4)}
                 if rec_b["kept"] and (not record["kept"] or agreement["keypoint estimate"] <= agreement["brief alignment of the start"] + cfg.start_max_agreement_loss):
