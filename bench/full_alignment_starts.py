@@ -21,14 +21,12 @@ import os
 import sys
 
 import numpy as np
-import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _bench_common import cached_detections, episode_name, episode_parser  # noqa: E402
 
 from ctrnetx.data.episode import find_episodes, load_episode, robot_ref_of  # noqa: E402
-from ctrnetx.eval.episode_eval import load_ground_truth  # noqa: E402
-from ctrnetx.eval.metrics import add_error  # noqa: E402
+from ctrnetx.eval.episode_eval import episode_errors, load_ground_truth  # noqa: E402
 from ctrnetx.models.store import load_model  # noqa: E402
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, outline_pixel_scale, resolve_config  # noqa: E402
 from ctrnetx.pipeline.outline import OutlineAligner, OutlineConfig, episode_frames, representative_frames, working_view  # noqa: E402
@@ -46,10 +44,9 @@ def episode_row(path: str, model, model_path: str | None, cache: str | None, rad
     if cal.T_cam_base is None:
         return None
     T_kp = cal.T_cam_base
-    dream = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "dream").numpy()
 
     def add_mm(T: np.ndarray) -> float:
-        return 1000 * float(np.mean([add_error(T, T_true, p) for p in dream]))
+        return 1000 * episode_errors(T, T_true, robot, ep.joints)["add_m"]
 
     w, h = ep.intrinsics.width, ep.intrinsics.height
     ocfg = OutlineConfig(pixel_scale=outline_pixel_scale(det.view_diagonal(w, h, cfg.confidence_threshold), w, h), bootstrap=0)
