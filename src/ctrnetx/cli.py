@@ -137,17 +137,17 @@ def _within_words(px: float | None) -> str:
 # share of synthetic frames in each batch of `calibrate --adapt`: the model is for this episode, so
 # fewer are mixed in than `selftrain` mixes in for models meant to serve other episodes; on panda_1
 # (a development choice) 7/8, 1/2 and 1/4 gave single-frame AUC 36.0, 41.0 and 46.9 in 3 rounds,
-# 1/4 in 5 rounds 51.7 (README)
+# 1/4 in 5 rounds 51.7 (docs/adapting.md)
 ADAPT_SOURCE_FRACTION = 0.25
 ADAPT_ROUNDS = 5
 # weight of the labels taken from the robot rendered at the episode pose where the detector missed
 # a keypoint (`PseudoLabelConfig.render_weight`); panda_1 (development): single-frame AUC 65.7
-# without them, 76.2 with them, its close-ups 0 -> 50.9; held-out syn_shift/2 55.1 -> 55.9 (README)
+# without them, 76.2 with them, its close-ups 0 -> 50.9; held-out syn_shift/2 55.1 -> 55.9 (docs/adapting.md)
 ADAPT_RENDER_WEIGHT = 1.0
 # robot-mask targets of `calibrate --adapt` (`PseudoLabelConfig.mask_target`): the robot's
 # silhouette at the episode pose instead of the teacher's masks; panda_1 (development): the
 # adapted model's mask IoU 0.40 -> 0.78, single-frame AUC 76.2 -> 73.9; held-out syn_shift/2
-# 55.9 -> 59.6 (README)
+# 55.9 -> 59.6 (docs/adapting.md)
 ADAPT_MASK_TARGET = "rendered"
 
 

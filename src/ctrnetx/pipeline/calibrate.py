@@ -40,11 +40,11 @@ class CalibrationConfig:
     decoder: str = "dark"
     # network input size relative to the model's training size (each side; 1: the training pixel
     # count at the image's aspect ratio). Larger inputs gave closer detections on panda_1 but a
-    # worse keypoint estimate (README, outline starts): 1 stays the default
+    # worse keypoint estimate (docs/pipeline.md, where it starts): 1 stays the default
     detect_input_scale: float = 1.0
     # detect again on a crop around a robot that spans less than this share of the image
     # (`detect.ZoomConfig`; the network was trained on robots spanning about 35-90 % of it); 0:
-    # one pass. On far-camera episodes it brought the detections from 9.8 to 3.6 px (README)
+    # one pass. On far-camera episodes it brought the detections from 9.8 to 3.6 px (docs/benchmarks.md)
     detect_zoom_below: float = 0.4
     # ... and detect each batch of frames straight on the crop around the robot of the batch
     # before (a fixed camera's frames in time order, `detect.RobotTrack`; the first frame alone,
@@ -145,7 +145,7 @@ class CalibrationConfig:
     # single mode with the outline: each frame's pose is also solved without the keypoints of the
     # part the tool is mounted on (`Robot.tool_part`; a foreign tool hides or changes what is
     # around them), both candidates are fitted to the frame's outline, and the one with more of
-    # its outline on image edges is kept (README, single frames)
+    # its outline on image edges is kept (docs/pipeline.md, single frames)
     frame_without_tool_part: bool = True
     # batch mode: the reported 1-sigma is at least this (translation m, rotation deg). `calibrate
     # --adapt` sets it to the starting model's 1-sigma for the episode: the adapted model learnt its

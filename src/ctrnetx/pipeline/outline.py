@@ -65,7 +65,7 @@ class OutlineConfig:
     # drifts 3.9 mm (median, 16 held-out synthetic episodes) on the image's pixels, 2.8 mm on
     # renders twice as fine, 2.8 mm three times as fine (`bench/outline_drift.py`); the last 5
     # rounds at 2 gave the poses of all 15 at 2 within 0.3 mm but one, for 1-6 s more per
-    # episode than the image's pixels (README)
+    # episode than the image's pixels (docs/pipeline.md)
     render_supersample: int = 2
     supersample_rounds: int = 5
     # ... and those last rounds measure the point-to-edge distance with this soft-L1 scale instead
@@ -73,7 +73,7 @@ class OutlineConfig:
     # that disagree with the rest (texture, occluders, shadows) pull less. Started from the
     # reference pose (`bench/outline_drift.py --set fine_loss_scale_px=S`), the 16 tuning
     # episodes drift 3.8 / 3.5 / 3.0 mm (mean; median 2.5 / 2.5 / 2.3) at 1.5 / 1.0 / 0.7 px,
-    # 0.7 closer on 8 and further on none; chosen there, then run on the rest (README)
+    # 0.7 closer on 8 and further on none; chosen there, then run on the rest (docs/pipeline.md)
     fine_loss_scale_px: float = 0.7
     bootstrap: int = 30  # cluster-bootstrap samples of the final solve for the uncertainty
     # 1-sigma = this factor x the bootstrap spread (frames and links in quadrature): the bootstrap
@@ -120,7 +120,7 @@ class OutlineConfig:
     # Over the briefly aligned starts of 48 episodes with at least 3 configurations (panda_1 and 6
     # windows of it, 31 synthetic tuning and held-out episodes, 10 of `bench pose`; 720 starts)
     # none of the 273 ending more than 100 mm off reached 0.88, and 91 of the 366 ending within
-    # 20 mm reached 0.95 (`bench/start_shares.py`; README, short recordings). Above 1: never.
+    # 20 mm reached 0.95 (`bench/start_shares.py`; docs/pipeline.md, short recordings). Above 1: never.
     trusted_edge_share: float = 0.95
     trusted_min_frames: int = 3
     # the full alignment from a winner other than the keypoint estimate starts from its briefly
@@ -137,7 +137,7 @@ class OutlineConfig:
     # in frame_rounds rounds with the search radius shrinking from frame_search_start_px; each
     # keypoint's reprojection counts frame_keypoint_weight times an outline point, its soft-L1
     # scale is frame_keypoint_scale_px. A wider first search (15 px) did better on synthetic
-    # tuning episodes and worse on real clutter (README, single frames). The fitted pose is kept
+    # tuning episodes and worse on real clutter (docs/pipeline.md, single frames). The fitted pose is kept
     # only with at least frame_min_edge_gain more of its outline on edges than the PnP pose's
     frame_rounds: int = 8
     frame_search_start_px: float = 8.0
@@ -146,7 +146,7 @@ class OutlineConfig:
     frame_min_edge_gain: float = 0.02
     # the last frame_fine_rounds of those rounds measure the outline's distances with
     # fine_loss_scale_px instead of loss_scale_px, as the episode alignment's last rounds do
-    # (single-frame AUC on panda_1 53.6 -> 55.3, on the 16 tuning episodes 55.7 -> 56.7; README)
+    # (single-frame AUC on panda_1 53.6 -> 55.3, on the 16 tuning episodes 55.7 -> 56.7; docs/pipeline.md)
     frame_fine_rounds: int = 3
     # a frame's fit is kept, and its candidates compared, by the share of the outline with an edge
     # within this radius (px), as the episode alignment's keep rule and start choice count
@@ -155,7 +155,7 @@ class OutlineConfig:
     # onto them gains too little to be kept. None: within the final search radius. The frame's
     # verdict still reads the share within the final radius (its thresholds were chosen on it).
     # Single-frame AUC: 16 tuning episodes 56.7 -> 61.5, 16 held-out 48.0 -> 52.7, panda_1
-    # 55.3 -> 55.7 (README, single frames)
+    # 55.3 -> 55.7 (docs/pipeline.md, single frames)
     frame_judge_within_px: float | None = 1.0
     # the last frame_supersample_rounds of a frame's rounds take its outline from renders
     # `render_supersample` times finer than the image, as the episode alignment's last rounds do
@@ -166,7 +166,7 @@ class OutlineConfig:
     frame_supersample_rounds: int = 0
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
-    # panda_1 and the tuning and held-out synthetic episodes, README): for smaller moves the same
+    # panda_1 and the tuning and held-out synthetic episodes, docs/pipeline.md): for smaller moves the same
     # surface points still form the outline, so they are re-projected instead (the contour moves
     # over the surface only to second order). 0: render in every round.
     rerender_px: float = 0.5
@@ -175,7 +175,7 @@ class OutlineConfig:
     pixel_scale: float | None = None
     # a view wider than this (px: the image, or the crops by pixel_scale) is aligned on images
     # downscaled to it, and the pixel settings with them: rendering outlines of a 1280x960 image
-    # took 195 s for panda_1's batch outline, while 640 px gave the same accuracy (README); 0: never
+    # took 195 s for panda_1's batch outline, while 640 px gave the same accuracy (docs/benchmarks.md); 0: never
     max_view_width_px: float = 640.0
 
     def trusts(self, share: float, configurations: int) -> bool:

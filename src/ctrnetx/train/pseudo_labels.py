@@ -32,7 +32,7 @@ with a single `T_cam_base`. Each round:
    augmentations: geometry, colour, blur, noise, occluders), with the teacher's robot mask (or,
    with `mask_target="rendered"`, the robot's silhouette rendered at the episode pose) and part
    probabilities as soft targets, mixed with labelled synthetic frames of the pre-training
-   domain (`source`; without them the model drifted on the measured domain shift, README).
+   domain (`source`; without them the model drifted on the measured domain shift, docs/adapting.md).
 
 No ground truth is read and no checkpoint is chosen by a score: the run's result is its last
 model. Report accuracy on other episodes than the ones trained on (the model's metadata lists them).
@@ -104,7 +104,7 @@ class PseudoLabelConfig:
     max_outline_episode_error: float = 0.04
     min_episode_keypoints: int = 20  # ... and those whose pose rests on fewer keypoints
     outline: bool = True  # label under the episode pose refined on the robot's outline (`pipeline.outline`)
-    refine_rounds: int = 0  # in the first N rounds, each episode's pose is refined against the teacher's masks before labelling; ~30 s per episode, no better on validation episodes (README)
+    refine_rounds: int = 0  # in the first N rounds, each episode's pose is refined against the teacher's masks before labelling; ~30 s per episode, no better on validation episodes (docs/adapting.md)
     min_labels_per_frame: float = 4.0  # ... and those where fewer detections per frame agree with the pose (a wrong pose that fits a few keypoints)
     heatmap_weight: float = 100.0
     mask_weight: float = 0.5
@@ -446,5 +446,5 @@ def selftrain_episodes(episode_dirs: list[str], out: str, init: str | None = Non
         note(f"rendering {source_frames} labelled synthetic frames at {w}x{h} into {folder} (once; 1,500 take about a minute on 2 cores), mixed into every batch so that the model does not forget")
         cfg.source = [render_source(folder, source_frames, robot_ref, w, h, progress)]
     elif not cfg.source:
-        note("note: no synthetic frames mixed in (--source-fraction 0); without them self-training drifted on the measured domain shift (README)")
+        note("note: no synthetic frames mixed in (--source-fraction 0); without them self-training drifted on the measured domain shift (docs/adapting.md)")
     return selftrain_labels(cfg, episodes, progress)

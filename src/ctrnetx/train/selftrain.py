@@ -76,7 +76,7 @@ class SelfTrainConfig:
     seed: int = 0
     ignore_tool: bool = True  # render without the tool, no penalty near the flange (chosen on validation episodes)
     # pseudo-labels and anchors (see the module doc) are off by default: on the shifted-domain test
-    # they were worse than the starting model (README), like the silhouette loss alone
+    # they were worse than the starting model (docs/adapting.md), like the silhouette loss alone
     refine_first: bool = False  # refine each episode's first estimate against the teacher's masks (render and compare)
     pseudo_label_weight: float = 0.0  # heatmap loss towards keypoints projected at the refined pose; 0 = silhouette only
     heatmap_weight: float = 100.0  # scale of that heatmap loss, as in supervised training
