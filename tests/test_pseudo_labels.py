@@ -86,6 +86,26 @@ def test_keypoints_the_teacher_missed_are_labelled_where_the_rendered_robot_show
     assert np.array_equal(lab.weight[~missed], plain.weight[~missed])
 
 
+def test_frames_whose_keypoints_the_teacher_missed_are_drawn_more_often(episode_dir, panda):
+    ep = load_episode(episode_dir, panda.joint_names)
+    det, _, _ = _true_detections(ep, panda, np.random.default_rng(3))
+    det.uv[:2] += 60.0  # the teacher is far off on every keypoint of frames 0 and 1
+    det.uv[2, ::2] += 60.0  # ... and on half of frame 2's
+    cfg = PseudoLabelConfig(episodes=[], out="unused", outline=False, render_weight=1.0)
+    lab, _ = label_episode(ep, panda, "dense", list(panda.part_names), det, cfg)
+    assert lab is not None and lab.missed.shape == (len(ep),)
+    assert lab.missed[0] == 1.0 and lab.missed[1] == 1.0 and 0.3 < lab.missed[2] < 0.7 and (lab.missed[3:] == 0).all()
+    data = PseudoLabelDataset([ep], [lab], (256, 192), None)
+    assert data.draw_probabilities(0.0) is None  # no gain: every labelled frame alike
+    p = data.draw_probabilities(3.0)
+    frames = [i for _, _, i in data.items]
+    by_frame = dict(zip(frames, p))
+    assert np.isclose(p.sum(), 1.0) and np.isclose(by_frame[0] / by_frame[3], 4.0)  # 1 + 3 x all missed
+    assert np.isclose(by_frame[2] / by_frame[3], 1.0 + 3.0 * lab.missed[2])
+    no_share = dataclasses.replace(lab, missed=None)  # labels saved before the share existed
+    assert PseudoLabelDataset([ep], [no_share], (256, 192), None).draw_probabilities(3.0) is None
+
+
 def test_the_mask_target_can_be_the_robot_rendered_at_the_episode_pose(episode_dir, panda):
     """The teacher's masks are wrong (the whole frame is robot); with `mask_target="rendered"` the
     mask targets are the robot's silhouette under the episode pose, which matches the true masks."""

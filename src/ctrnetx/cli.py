@@ -149,6 +149,12 @@ ADAPT_RENDER_WEIGHT = 1.0
 # adapted model's mask IoU 0.40 -> 0.78, single-frame AUC 76.2 -> 73.9; held-out syn_shift/2
 # 55.9 -> 59.6 (docs/adapting.md)
 ADAPT_MASK_TARGET = "rendered"
+# frames drawn for training in proportion to 1 + this x the share of their labels at keypoints the
+# model missed (`PseudoLabelConfig.hard_frame_gain`), so that the close-ups it gets wrong are seen
+# more often; panda_1 (development), 5 rounds of 120 steps, seeds 0 and 1: single-frame AUC 70.8
+# and 72.3 -> 72.7 and 77.3, its close-ups 32.1 and 39.9 -> 41.0 and 55.0; held-out syn_shift/2
+# 66.7 -> 66.9, syn_ep/0 83.0 -> 83.6 (docs/adapting.md)
+ADAPT_HARD_FRAME_GAIN = 3.0
 
 
 def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
@@ -163,7 +169,7 @@ def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int
     try:
         r = selftrain_episodes([str(episode)], str(run), str(init) if init else None, source_frames=source_frames, note=typer.echo,
                                progress=sys.stderr.isatty(), source_fraction=ADAPT_SOURCE_FRACTION, rounds=ADAPT_ROUNDS, steps_per_round=steps, render_weight=ADAPT_RENDER_WEIGHT,
-                               mask_target=ADAPT_MASK_TARGET)
+                               mask_target=ADAPT_MASK_TARGET, hard_frame_gain=ADAPT_HARD_FRAME_GAIN)
     except NoPseudoLabelsError as e:
         typer.echo(f"adaptation skipped, calibrating with the starting model: {e}")
         return None
@@ -420,6 +426,7 @@ def selftrain_cmd(
     max_outline_episode_error: float = typer.Option(0.04, help="labels: the same limit for episodes whose pose was refined on the robot's outline (the labels then rest on the outline; the keypoints' error is mostly the bias being removed)."),
     render_weight: float = typer.Option(0.0, min=0.0, help="labels: weight of labels for keypoints the model missed where the robot rendered at the episode's pose shows them; 0 = none."),
     mask_target: str = typer.Option("teacher", help="labels: robot-mask targets, 'teacher' (the starting model's masks) or 'rendered' (the robot's silhouette rendered at each episode's pose)."),
+    hard_frame_gain: float = typer.Option(0.0, min=0.0, help="labels: draw frames for training with probability 1 + this x the share of their labels at keypoints the model missed; 0 = every frame alike."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (default 5e-5, Adam(W))."),
     frames_per_step: int = typer.Option(4, help="silhouette: frames of one episode per step."),
     pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="silhouette: weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only."),
@@ -434,7 +441,8 @@ def selftrain_cmd(
     if method == "labels":
         from ctrnetx.train.pseudo_labels import selftrain_episodes
 
-        overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error, "render_weight": render_weight, "mask_target": mask_target}
+        overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error, "render_weight": render_weight, "mask_target": mask_target,
+                     "hard_frame_gain": hard_frame_gain}
         if lr is not None:
             overrides["lr"] = lr
         r = selftrain_episodes(episodes, str(out), str(init) if init else None, [str(x) for x in source or []], source_frames, note=typer.echo, progress=sys.stderr.isatty(), **overrides)

@@ -90,6 +90,10 @@ class PseudoLabelConfig:
     label_radius: float = 0.02  # a detection is a label when within this fraction of the image diagonal of its projection
     label_at: str = "projection"  # where such a label sits: "projection" (at the episode's pose: the pose averages the detections' noise) or "detection"
     render_weight: float = 0.0  # weight of labels at the projection of keypoints the robot rendered at the episode pose shows, where the teacher missed them; 0 = none
+    # frames are drawn for training with probability proportional to 1 + this x the share of
+    # their labels that the teacher missed (`rendered` or `filled`): frames the model gets wrong
+    # are seen more often; 0 = every labelled frame alike
+    hard_frame_gain: float = 0.0
     render_depth_tolerance_m: float = 0.02  # ... a keypoint shows when its link covers a pixel within 2 px of it at a depth this close to its own
     mask_target: str = "teacher"  # the robot-mask target: "teacher" (its predicted masks) or "rendered" (the robot's silhouette at the episode pose; the teacher's where the robot has no URDF to render)
     fill_weight: float = 0.0  # weight of labels at the projection of keypoints the teacher missed; 0 = none (0.3 was worse on validation episodes)
@@ -120,7 +124,8 @@ class PseudoLabelConfig:
 class EpisodeLabels:
     """Pseudo-labels of one episode's frames: `uv (T, K, 2)` target px in the original images,
     `weight (T, K)` (0 = no loss), `in_frame (T, K)` (False: target "no peak"), `mask (T, h, w)` and
-    `parts (T, P)` the teacher's probabilities; `counts` per label kind."""
+    `parts (T, P)` the teacher's probabilities; `counts` per label kind; `missed (T,)` the share
+    of each frame's labels at keypoints the teacher missed (0 for a frame without labels)."""
 
     uv: np.ndarray
     weight: np.ndarray
@@ -128,6 +133,7 @@ class EpisodeLabels:
     mask: np.ndarray
     parts: np.ndarray
     counts: dict
+    missed: np.ndarray | None = None
 
 
 def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list[str], det: Detections, cfg: PseudoLabelConfig, refine: bool = False) -> tuple[EpisodeLabels | None, dict]:
@@ -185,7 +191,9 @@ def label_episode(ep: Episode, robot: Robot, keypoint_set: str, part_names: list
     counts = {"detected": int(detected.sum()), "rendered": int(rendered.sum()), "filled": int(filled.sum()), "out_of_frame": int(out.sum()), "none": int((weight == 0).sum())}
     mask = rendered_silhouettes(views, h, w) if cfg.mask_target == "rendered" and views is not None else det.mask_prob
     record["mask_target"] = "rendered" if mask is not det.mask_prob else "teacher"
-    labels = EpisodeLabels(uv.astype(np.float32), weight, ~out, mask.astype(np.float32), det.part_prob.astype(np.float32), counts)
+    labelled = ((detected | rendered | filled) & (weight > 0)).sum(1)
+    missed = np.where(labelled > 0, ((rendered | filled) & (weight > 0)).sum(1) / np.maximum(labelled, 1), 0.0).astype(np.float32)
+    labels = EpisodeLabels(uv.astype(np.float32), weight, ~out, mask.astype(np.float32), det.part_prob.astype(np.float32), counts, missed)
     return labels, {**record, **counts}
 
 
@@ -260,6 +268,15 @@ class PseudoLabelDataset(torch.utils.data.Dataset):
         self.items = [(ep, lab, i) for ep, lab in zip(episodes, labels) for i in range(len(ep)) if lab.weight[i].any()]
         self._images: dict[str, np.ndarray] = {}
 
+    def draw_probabilities(self, hard_frame_gain: float) -> np.ndarray | None:
+        """`(len(self),)` probabilities of drawing each item: proportional to 1 + `hard_frame_gain`
+        x the share of its frame's labels at keypoints the teacher missed; None (uniform) when the
+        gain is 0 or the labels do not say."""
+        if hard_frame_gain <= 0 or any(lab.missed is None for _, lab, _ in self.items):
+            return None
+        w = np.array([1.0 + hard_frame_gain * float(lab.missed[i]) for _, lab, i in self.items])
+        return w / w.sum()
+
     def __len__(self) -> int:
         return len(self.items)
 
@@ -300,21 +317,22 @@ def _save_labels(path: str, labels: list[EpisodeLabels | None]) -> None:
     arrays = {}
     for j, lab in enumerate(labels):
         if lab is not None:
-            for f in ("uv", "weight", "in_frame", "mask", "parts"):
-                arrays[f"{j}_{f}"] = getattr(lab, f)
+            for f in ("uv", "weight", "in_frame", "mask", "parts", "missed"):
+                if getattr(lab, f) is not None:
+                    arrays[f"{j}_{f}"] = getattr(lab, f)
     tmp = path + ".tmp.npz"
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
 
 
 def _load_labels(path: str, n: int) -> list[EpisodeLabels | None]:
-    with np.load(path) as z:
-        return [EpisodeLabels(*(z[f"{j}_{f}"] for f in ("uv", "weight", "in_frame", "mask", "parts")), {}) if f"{j}_uv" in z else None for j in range(n)]
+    with np.load(path) as z:  # label files written before `missed` existed load without it
+        return [EpisodeLabels(*(z[f"{j}_{f}"] for f in ("uv", "weight", "in_frame", "mask", "parts")), {}, z[f"{j}_missed"] if f"{j}_missed" in z else None) if f"{j}_uv" in z else None for j in range(n)]
 
 
-def _random_batch(dataset, n: int, rng: np.random.Generator) -> dict:
-    """`n` random items of `dataset` as one batch."""
-    return collate_frames([dataset[int(i)] for i in rng.choice(len(dataset), size=n, replace=len(dataset) < n)])
+def _random_batch(dataset, n: int, rng: np.random.Generator, p: np.ndarray | None = None) -> dict:
+    """`n` random items of `dataset` as one batch, drawn with probabilities `p` (None: uniform)."""
+    return collate_frames([dataset[int(i)] for i in rng.choice(len(dataset), size=n, replace=len(dataset) < n, p=p)])
 
 
 def _config_dict(cfg: PseudoLabelConfig) -> dict:
@@ -386,12 +404,13 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
             example = f" (for example {skipped[0]['episode']}: {skipped[0]['skipped']})" if skipped else ""
             raise NoPseudoLabelsError(f"no episode gave pseudo-labels{example}: the starting model's keypoints do not agree well enough with one pose; self-train on episodes where more of the robot is in view, or allow a larger error with --max-episode-error (details: {records_path})")
         target = PseudoLabelDataset([e for e, _ in kept], [lab for _, lab in kept], size, cfg.augment, cfg.seed + rnd)
+        draw = target.draw_probabilities(cfg.hard_frame_gain)
         model.train()
         bar = tqdm(total=cfg.steps_per_round, initial=step, desc=f"round {rnd + 1}/{cfg.rounds}: train", unit="step", disable=None if progress else True)
         while step < cfg.steps_per_round:
             rng = np.random.default_rng([cfg.seed, rnd, step])
             target.epoch = step
-            batch = _random_batch(target, cfg.batch_size - n_src, rng)
+            batch = _random_batch(target, cfg.batch_size - n_src, rng, draw)
             if n_src:
                 source.epoch = rnd * cfg.steps_per_round + step
                 b2 = _random_batch(source, n_src, rng)
