@@ -151,10 +151,11 @@ ADAPT_RENDER_WEIGHT = 1.0
 ADAPT_MASK_TARGET = "rendered"
 # frames drawn for training in proportion to 1 + this x the share of their labels at keypoints the
 # model missed (`PseudoLabelConfig.hard_frame_gain`), so that the close-ups it gets wrong are seen
-# more often; panda_1 (development), 5 rounds of 120 steps, seeds 0 and 1: single-frame AUC 70.8
-# and 72.3 -> 72.7 and 77.3, its close-ups 32.1 and 39.9 -> 41.0 and 55.0; held-out syn_shift/2
-# 66.7 -> 66.9, syn_ep/0 83.0 -> 83.6 (docs/adapting.md)
-ADAPT_HARD_FRAME_GAIN = 3.0
+# more often. A gain of 3 on panda_1 (development), 5 rounds of 120 steps, seeds 0 and 1:
+# single-frame AUC 70.8 and 72.3 -> 72.7 and 77.3, held-out syn_shift/2 66.7 -> 66.9, syn_ep/0
+# 83.0 -> 83.6; but with the default 300 steps panda_1 73.0 -> 71.7, so it stays off
+# (docs/adapting.md)
+ADAPT_HARD_FRAME_GAIN = 0.0
 
 
 def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
