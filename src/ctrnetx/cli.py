@@ -153,7 +153,7 @@ ADAPT_MASK_TARGET = "rendered"
 # model missed (`PseudoLabelConfig.hard_frame_gain`), so that the close-ups it gets wrong are seen
 # more often. A gain of 3 on panda_1 (development), 5 rounds of 120 steps, seeds 0 and 1:
 # single-frame AUC 70.8 and 72.3 -> 72.7 and 77.3, held-out syn_shift/2 66.7 -> 66.9, syn_ep/0
-# 83.0 -> 83.6; but with the default 300 steps panda_1 73.0 -> 71.7, so it stays off
+# 83.0 -> 83.6; but with the default 300 steps panda_1 73.0 and 76.1 -> 71.7 and 72.2, so it stays off
 # (docs/adapting.md)
 ADAPT_HARD_FRAME_GAIN = 0.0
 
