@@ -14,7 +14,8 @@ import argparse
 import torch
 from safetensors.torch import load_file
 
-from ctrnetx.models.store import load_model, model_metadata, save_model
+from ctrnetx.errors import InputError
+from ctrnetx.models.store import average_states, load_model, model_metadata, save_model
 
 
 def main() -> None:
@@ -26,9 +27,10 @@ def main() -> None:
         ap.error("give at least two models")
     model = load_model(args.models[0])
     states = [load_file(p) for p in args.models]
-    if any(set(s) != set(states[0]) for s in states):
-        raise SystemExit("error: the models have different tensors; a soup needs one architecture")
-    soup = {k: (sum(s[k].double() for s in states) / len(states)).to(v.dtype) if v.is_floating_point() else v for k, v in states[0].items()}
+    try:
+        soup = average_states(states)
+    except InputError as e:
+        raise SystemExit(f"error: {e}") from None
     model.load_state_dict(soup)
     # provenance: the files averaged and the training step each was saved at
     save_model(model, args.out, {"soup_of": list(args.models), "step": [model_metadata(p).get("step") for p in args.models]})

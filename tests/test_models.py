@@ -113,3 +113,18 @@ def test_detector_geometry_sidecar(tmp_path):
     (tmp_path / "m.geometry.json").write_text(json.dumps({"keypoint_shrink": "big"}))
     with pytest.raises(InputError, match="keypoint_shrink"):
         detector_geometry(path)
+
+
+def test_averaged_states_weigh_each_model_and_refuse_other_architectures():
+    from ctrnetx.models.store import average_states
+
+    a = {"w": torch.zeros(3), "n": torch.tensor(4)}
+    b = {"w": torch.full((3,), 8.0), "n": torch.tensor(9)}
+    mean = average_states([a, b], [0.25, 0.75])
+    assert torch.allclose(mean["w"], torch.full((3,), 6.0)) and mean["w"].dtype == torch.float32
+    assert int(mean["n"]) == 4  # integer tensors (BatchNorm counters) come from the first model
+    assert torch.allclose(average_states([a, b])["w"], torch.full((3,), 4.0))
+    with pytest.raises(InputError, match="different tensors"):
+        average_states([a, {"v": torch.zeros(3)}])
+    with pytest.raises(InputError, match="sum to 1"):
+        average_states([a, b], [0.5, 0.6])

@@ -224,6 +224,24 @@ def test_loop_writes_a_model_resumes_and_refuses_other_settings(episode_dir, pan
         selftrain_labels(dataclasses.replace(cfg, lr=1.0), [ep], progress=False)
 
 
+def test_the_final_model_can_be_blended_with_the_starting_one(episode_dir, panda, tmp_path):
+    ep = load_episode(episode_dir, panda.joint_names)
+    out = str(tmp_path / "run")
+    cfg = PseudoLabelConfig(episodes=[episode_dir], out=out, rounds=1, steps_per_round=2, batch_size=2, checkpoint_every=1, min_labels_per_frame=1.0, min_episode_keypoints=6, blend_start=0.25)
+    r = selftrain_labels(cfg, [ep], progress=False)
+    assert r["model"] == os.path.join(out, "model.safetensors")
+    key = "heatmap_head.weight"
+    start = load_model(None).state_dict()[key].double()
+    trained = load_model(os.path.join(out, "model_selftrained.safetensors")).state_dict()[key].double()
+    blended = load_model(r["model"]).state_dict()[key].double()
+    assert not torch.equal(start, trained)
+    assert torch.allclose(blended, 0.25 * start + 0.75 * trained, atol=1e-6)
+    assert model_metadata(r["model"])["blend_start"] == 0.25
+    r2 = selftrain_labels(dataclasses.replace(cfg, blend_start=0.5), [ep], progress=False)  # a finished run blends again, from the same self-trained model
+    again = load_model(r2["model"]).state_dict()[key].double()
+    assert torch.allclose(again, 0.5 * start + 0.5 * trained, atol=1e-6)
+
+
 def test_refinement_that_cannot_run_keeps_the_plain_pose(episode_dir, panda):
     ep = load_episode(episode_dir, panda.joint_names)
     det, _, _ = _true_detections(ep, panda, np.random.default_rng(5))

@@ -156,6 +156,11 @@ ADAPT_MASK_TARGET = "rendered"
 # 83.0 -> 83.6; but with the default 300 steps panda_1 73.0 and 76.1 -> 71.7 and 72.2, so it stays off
 # (docs/adapting.md)
 ADAPT_HARD_FRAME_GAIN = 0.0
+# the adapted model is this share of the starting model's weights averaged with the self-trained
+# one's (`PseudoLabelConfig.blend_start`). 0.5 on panda_1 (development), 300 steps, seeds 0 and 1:
+# single-frame AUC 73.0 and 76.1 -> 78.9 and 76.4; held-out syn_shift/2 68.7 -> 70.2 (batch 39 ->
+# 21 mm), syn_ep/0 82.5 -> 78.4: within what a frame or two moves, so it stays off (docs/adapting.md)
+ADAPT_BLEND_START = 0.0
 
 
 def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int = 300, source_frames: int = 1500) -> str | None:
@@ -170,7 +175,7 @@ def _adapt_to_episode(episode: Path, run: Path, init: Optional[Path], steps: int
     try:
         r = selftrain_episodes([str(episode)], str(run), str(init) if init else None, source_frames=source_frames, note=typer.echo,
                                progress=sys.stderr.isatty(), source_fraction=ADAPT_SOURCE_FRACTION, rounds=ADAPT_ROUNDS, steps_per_round=steps, render_weight=ADAPT_RENDER_WEIGHT,
-                               mask_target=ADAPT_MASK_TARGET, hard_frame_gain=ADAPT_HARD_FRAME_GAIN)
+                               mask_target=ADAPT_MASK_TARGET, hard_frame_gain=ADAPT_HARD_FRAME_GAIN, blend_start=ADAPT_BLEND_START)
     except NoPseudoLabelsError as e:
         typer.echo(f"adaptation skipped, calibrating with the starting model: {e}")
         return None
@@ -428,6 +433,7 @@ def selftrain_cmd(
     render_weight: float = typer.Option(0.0, min=0.0, help="labels: weight of labels for keypoints the model missed where the robot rendered at the episode's pose shows them; 0 = none."),
     mask_target: str = typer.Option("teacher", help="labels: robot-mask targets, 'teacher' (the starting model's masks) or 'rendered' (the robot's silhouette rendered at each episode's pose)."),
     hard_frame_gain: float = typer.Option(0.0, min=0.0, help="labels: draw frames for training with probability 1 + this x the share of their labels at keypoints the model missed; 0 = every frame alike."),
+    blend_start: float = typer.Option(0.0, min=0.0, max=0.99, help="labels: the final model is this share of the starting model's weights averaged with the self-trained one's (which stays in OUT/model_selftrained.safetensors); 0 = the self-trained model."),
     lr: Optional[float] = typer.Option(None, help="Learning rate (default 5e-5, Adam(W))."),
     frames_per_step: int = typer.Option(4, help="silhouette: frames of one episode per step."),
     pseudo_label_weight: float = typer.Option(0.0, min=0.0, help="silhouette: weight of a heatmap loss towards keypoints at each episode's pose refined against the masks, with the part and mask heads held to the starting model; 0 = silhouette loss only."),
@@ -443,7 +449,7 @@ def selftrain_cmd(
         from ctrnetx.train.pseudo_labels import selftrain_episodes
 
         overrides = {"rounds": rounds, "steps_per_round": steps, "source_fraction": source_fraction, "seed": seed, "max_episode_error": max_episode_error, "max_outline_episode_error": max_outline_episode_error, "render_weight": render_weight, "mask_target": mask_target,
-                     "hard_frame_gain": hard_frame_gain}
+                     "hard_frame_gain": hard_frame_gain, "blend_start": blend_start}
         if lr is not None:
             overrides["lr"] = lr
         r = selftrain_episodes(episodes, str(out), str(init) if init else None, [str(x) for x in source or []], source_frames, note=typer.echo, progress=sys.stderr.isatty(), **overrides)

@@ -87,6 +87,21 @@ def detector_geometry(model_path: str | None, robot: str = "panda") -> dict:
     return data
 
 
+def average_states(states: list[dict], weights: list[float] | None = None) -> dict:
+    """The weighted mean of state dicts of one architecture (`weights` sum to 1; None: equal).
+    Floating-point tensors (weights and BatchNorm statistics) are averaged in float64 and cast
+    back; integer ones (BatchNorm step counters) are taken from the first. Raises `InputError`
+    when the states hold different tensors."""
+    if not states:
+        raise InputError("no models to average")
+    if any(set(s) != set(states[0]) for s in states):
+        raise InputError("the models have different tensors; only models of one architecture can be averaged")
+    weights = [1.0 / len(states)] * len(states) if weights is None else [float(w) for w in weights]
+    if len(weights) != len(states) or abs(sum(weights) - 1.0) > 1e-6 or min(weights) < 0:
+        raise InputError(f"averaging weights must be one per model, non-negative and sum to 1, got {weights}")
+    return {k: sum(w * s[k].double() for w, s in zip(weights, states)).to(v.dtype) if v.is_floating_point() else v for k, v in states[0].items()}
+
+
 def model_metadata(path: str) -> dict:
     from safetensors import safe_open
 
@@ -95,4 +110,4 @@ def model_metadata(path: str) -> dict:
     return {k: json.loads(v) for k, v in meta.items()}
 
 
-__all__ = ["default_model_path", "detector_geometry", "detector_geometry_path", "load_model", "model_metadata", "save_model"]
+__all__ = ["average_states", "default_model_path", "detector_geometry", "detector_geometry_path", "load_model", "model_metadata", "save_model"]

@@ -43,6 +43,7 @@ counts), `checkpoint.pt` (resume), `model.safetensors` (latest weights), `metric
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import time
@@ -59,7 +60,8 @@ from ctrnetx.data.episode import Episode, load_episode, robot_ref_of
 from ctrnetx.data.frames import FrameDataset, list_frames, resize_uv
 from ctrnetx.data.io import keep_jsonl_records, read_image, write_json
 from ctrnetx.errors import InputError
-from ctrnetx.models.store import load_model, save_model
+from ctrnetx.models.keypoint_net import KeypointNet
+from ctrnetx.models.store import average_states, load_model, save_model
 from ctrnetx.geometry.intrinsics import in_image, project_with_depth, rescale_pixels
 from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_from_detections, run_detection, used_keypoints
 from ctrnetx.pipeline.detect import Detections, network_input_size
@@ -94,6 +96,10 @@ class PseudoLabelConfig:
     # their labels that the teacher missed (`rendered` or `filled`): frames the model gets wrong
     # are seen more often; 0 = every labelled frame alike
     hard_frame_gain: float = 0.0
+    # the model written at the end is this share of the starting model's weights plus the rest of
+    # the self-trained model's (a weight average, `models.store.average_states`; the self-trained
+    # one alone stays in `model_selftrained.safetensors`); 0 = the self-trained model itself
+    blend_start: float = 0.0
     render_depth_tolerance_m: float = 0.02  # ... a keypoint shows when its link covers a pixel within 2 px of it at a depth this close to its own
     mask_target: str = "teacher"  # the robot-mask target: "teacher" (its predicted masks) or "rendered" (the robot's silhouette at the episode pose; the teacher's where the robot has no URDF to render)
     fill_weight: float = 0.0  # weight of labels at the projection of keypoints the teacher missed; 0 = none (0.3 was worse on validation episodes)
@@ -360,7 +366,7 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
     ks, parts = model.cfg.keypoint_set, list(model.cfg.part_names)
     run = RunFolder(cfg.out)
     mine = _config_dict(cfg)
-    run.claim(mine, may_change=("rounds", "steps_per_round"), what="self-training run", defaults=_config_dict(PseudoLabelConfig(cfg.episodes, cfg.out)))
+    run.claim(mine, may_change=("rounds", "steps_per_round", "blend_start"), what="self-training run", defaults=_config_dict(PseudoLabelConfig(cfg.episodes, cfg.out)))
     size = network_input_size(model, episodes[0].intrinsics.width, episodes[0].intrinsics.height)
     source = None
     if cfg.source and cfg.source_fraction > 0:
@@ -432,7 +438,26 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
         bar.close()
         summary_rounds.append({"round": rnd, "episodes_labelled": len(kept), "frames": len(target)})
         rnd, step = rnd + 1, 0
-    return {"rounds": summary_rounds, "episodes": len(episodes), "model": os.path.join(cfg.out, "model.safetensors")}
+    final = os.path.join(cfg.out, "model.safetensors")
+    if cfg.blend_start > 0:
+        final = blend_with_start(model, cfg.init, cfg.blend_start, cfg.out, {**meta, "round": rnd, "step": 0})
+    return {"rounds": summary_rounds, "episodes": len(episodes), "model": final}
+
+
+def blend_with_start(model: KeypointNet, init: str | None, share: float, out: str, metadata: dict) -> str:
+    """Write the self-trained `model` to OUT/model_selftrained.safetensors and, to
+    OUT/model.safetensors, the weight average of `share` of the starting model `init` (None: the
+    built-in one) and `1 - share` of it; returns the latter's path. Repeating it (a resumed run
+    that had finished) writes the same files."""
+    if not 0.0 < share < 1.0:
+        raise InputError(f"the starting model's share of the final weights must be between 0 and 1, got {share}")
+    save_model(model, os.path.join(out, "model_selftrained.safetensors"), metadata)
+    start = load_model(init, model.cfg.robot)
+    blended = copy.deepcopy(model)
+    blended.load_state_dict(average_states([start.state_dict(), model.state_dict()], [share, 1.0 - share]))
+    path = os.path.join(out, "model.safetensors")
+    save_model(blended, path, {**metadata, "blend_start": share})
+    return path
 
 
 def render_source(folder: str, frames: int, robot_ref: str, width: int, height: int, progress: bool = True) -> str:
