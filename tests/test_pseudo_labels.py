@@ -240,6 +240,8 @@ def test_the_final_model_can_be_blended_with_the_starting_one(episode_dir, panda
     r2 = selftrain_labels(dataclasses.replace(cfg, blend_start=0.5), [ep], progress=False)  # a finished run blends again, from the same self-trained model
     again = load_model(r2["model"]).state_dict()[key].double()
     assert torch.allclose(again, 0.5 * start + 0.5 * trained, atol=1e-6)
+    r3 = selftrain_labels(dataclasses.replace(cfg, blend_start=0.0), [ep], progress=False)  # ... and without a blend gives the self-trained model back
+    assert torch.equal(load_model(r3["model"]).state_dict()[key].double(), trained)
 
 
 def test_refinement_that_cannot_run_keeps_the_plain_pose(episode_dir, panda):

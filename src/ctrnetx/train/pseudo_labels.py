@@ -38,7 +38,9 @@ No ground truth is read and no checkpoint is chosen by a score: the run's result
 model. Report accuracy on other episodes than the ones trained on (the model's metadata lists them).
 
 Run folder: `config.json`, `labels_<round>.npz` and `labels_<round>.json` (per-episode label
-counts), `checkpoint.pt` (resume), `model.safetensors` (latest weights), `metrics.jsonl`.
+counts), `checkpoint.pt` (resume), `model.safetensors` (latest weights; with `blend_start`, after the last
+round, their average with the starting model's, the self-trained ones in
+`model_selftrained.safetensors`), `metrics.jsonl`.
 """
 
 from __future__ import annotations
@@ -441,6 +443,8 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
     final = os.path.join(cfg.out, "model.safetensors")
     if cfg.blend_start > 0:
         final = blend_with_start(model, cfg.init, cfg.blend_start, cfg.out, {**meta, "round": rnd, "step": 0})
+    elif os.path.exists(os.path.join(cfg.out, "model_selftrained.safetensors")):
+        save_model(model, final, {**meta, "round": rnd, "step": 0})  # an earlier blend of this run is undone
     return {"rounds": summary_rounds, "episodes": len(episodes), "model": final}
 
 
