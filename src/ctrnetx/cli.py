@@ -159,7 +159,7 @@ ADAPT_HARD_FRAME_GAIN = 0.0
 # the adapted model is this share of the starting model's weights averaged with the self-trained
 # one's (`PseudoLabelConfig.blend_start`). 0.5 on panda_1 (development), 300 steps, seeds 0 and 1:
 # single-frame AUC 73.0 and 76.1 -> 78.9 and 76.4; held-out syn_shift/2 68.7 -> 70.2 (batch 39 ->
-# 21 mm), syn_ep/0 82.5 -> 78.4: within what a frame or two moves, so it stays off (docs/adapting.md)
+# 21 mm), syn_ep/0 82.5 -> 78.4 and (seed 1) 82.5 -> 79.8: it stays off (docs/adapting.md)
 ADAPT_BLEND_START = 0.0
 
 
