@@ -242,6 +242,9 @@ def test_the_final_model_can_be_blended_with_the_starting_one(episode_dir, panda
     assert torch.allclose(again, 0.5 * start + 0.5 * trained, atol=1e-6)
     r3 = selftrain_labels(dataclasses.replace(cfg, blend_start=0.0), [ep], progress=False)  # ... and without a blend gives the self-trained model back
     assert torch.equal(load_model(r3["model"]).state_dict()[key].double(), trained)
+    with pytest.raises(InputError, match="blend start"):  # refused before any training
+        selftrain_labels(dataclasses.replace(cfg, out=str(tmp_path / "run2"), blend_start=1.0), [ep], progress=False)
+    assert not os.path.exists(tmp_path / "run2")
 
 
 def test_refinement_that_cannot_run_keeps_the_plain_pose(episode_dir, panda):

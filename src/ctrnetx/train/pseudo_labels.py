@@ -45,7 +45,6 @@ round, their average with the starting model's, the self-trained ones in
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 import time
@@ -359,6 +358,8 @@ def selftrain_labels(cfg: PseudoLabelConfig, episodes: list[Episode], progress: 
         raise InputError(f"unknown label position '{cfg.label_at}': use projection or detection")
     if cfg.mask_target not in ("teacher", "rendered"):
         raise InputError(f"unknown mask target '{cfg.mask_target}': use teacher or rendered")
+    if not 0.0 <= cfg.blend_start < 1.0:
+        raise InputError(f"the starting model's share of the final weights (blend start) must be in [0, 1), got {cfg.blend_start}")
     torch.manual_seed(cfg.seed)
     model = load_model(cfg.init)
     robot = load_robot(model.cfg.robot)
@@ -453,12 +454,9 @@ def blend_with_start(model: KeypointNet, init: str | None, share: float, out: st
     OUT/model.safetensors, the weight average of `share` of the starting model `init` (None: the
     built-in one) and `1 - share` of it; returns the latter's path. Repeating it (a resumed run
     that had finished) writes the same files."""
-    if not 0.0 < share < 1.0:
-        raise InputError(f"the starting model's share of the final weights must be between 0 and 1, got {share}")
     save_model(model, os.path.join(out, "model_selftrained.safetensors"), metadata)
-    start = load_model(init, model.cfg.robot)
-    blended = copy.deepcopy(model)
-    blended.load_state_dict(average_states([start.state_dict(), model.state_dict()], [share, 1.0 - share]))
+    blended = load_model(init, model.cfg.robot)
+    blended.load_state_dict(average_states([blended.state_dict(), model.state_dict()], [share, 1.0 - share]))
     path = os.path.join(out, "model.safetensors")
     save_model(blended, path, {**metadata, "blend_start": share})
     return path
