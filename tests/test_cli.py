@@ -127,6 +127,10 @@ def test_bad_options(tmp_path):
     bad = tmp_path / "settings.yaml"
     bad.write_text("randomization: {lighting: {p_shadows: 1}}\n")
     _assert_one_line_error(run_cli("synth", str(tmp_path / "s"), "--settings", str(bad)), "unknown setting randomization.lighting.p_shadows")
+    bad.write_text("frame_doubtful_consensus: 0\n")
+    _assert_one_line_error(run_cli("calibrate", str(tmp_path / "ep"), "--out", str(tmp_path / "o"), "--settings", str(bad)), "unknown setting frame_doubtful_consensus")
+    bad.write_text("mode: single\n")
+    _assert_one_line_error(run_cli("calibrate", str(tmp_path / "ep"), "--out", str(tmp_path / "o"), "--settings", str(bad)), "setting mode has its own command-line option")
     _assert_one_line_error(run_cli("selftrain", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "run")), "no episodes")
     _assert_one_line_error(run_cli("convert", str(tmp_path), "--format", "ctrnetx-panda", "--out", str(tmp_path / "ep")), "info.json")
 
@@ -227,10 +231,14 @@ def test_calibrate_says_where_results_went_and_replaces_stale_overlays(good_epis
 
 def test_single_mode_prints_and_writes_a_verdict_per_frame(good_episode, tmp_path):
     out = tmp_path / "single"
-    r = run_cli("calibrate", good_episode, "--out", str(out), "--mode", "single", "--no-video", "--overlays", "1")
+    moving = tmp_path / "moving.yaml"
+    moving.write_text("frame_doubtful_consensus_m: 0  # a camera that moves\n")
+    r = run_cli("calibrate", good_episode, "--out", str(out), "--mode", "single", "--no-video", "--overlays", "1", "--settings", str(moving))
     assert r.returncode == 0, r.stderr
     with open(out / "calibration.json") as f:
         res = json.load(f)
+    assert res["settings"]["frame_doubtful_consensus_m"] == 0 and res["settings"]["mode"] == "single"
+    assert not any("other frames' poses" in reason for fr in res["frames"] if fr.get("verdict") for reason in fr["verdict"]["reasons"])
     counts = res["frame_verdicts"]
     posed = [fr for fr in res["frames"] if fr["T_cam_base"] is not None]
     assert counts["usable"] + counts["doubtful"] == len(posed) > 0

@@ -84,6 +84,10 @@ def synth(
         typer.echo(f"preview: {write_preview(str(out), str(out / 'preview.png'))}")
 
 
+# CalibrationConfig fields that `ctrnetx calibrate` sets from its own options (refused in --settings)
+CALIBRATE_OPTION_FIELDS = ("mode", "visibility", "confidence_threshold", "refine", "refine_steps", "outline", "outline_starts", "frame_without_tool_part", "detect_zoom_below")
+
+
 @app.command("calibrate")
 def calibrate_cmd(
     episode: Path = typer.Argument(..., help="Episode folder (camera.json, joints.csv, images/)."),
@@ -102,11 +106,15 @@ def calibrate_cmd(
     tool_part_check: bool = typer.Option(True, help="single, with the outline: also solve each frame without the keypoints of the part the tool is mounted on (a foreign tool) and keep whichever pose puts more of its outline on image edges."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, where the detections agree with it or the rendered robot shows a keypoint, and the rendered robot's silhouette as mask target; synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
+    settings: Optional[Path] = typer.Option(None, help="YAML/JSON file of further calibration settings (fields of ctrnetx.pipeline.calibrate.CalibrationConfig), e.g. {frame_doubtful_consensus_m: 0} for a camera that moves in single mode; calibration.json records them under settings."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
+    from ctrnetx.overrides import apply_overrides, read_settings_file
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
     cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline, outline_starts=outline_starts, frame_without_tool_part=tool_part_check, detect_zoom_below=CalibrationConfig.detect_zoom_below if zoom else 0.0)
+    if settings:
+        cfg = apply_overrides(cfg, read_settings_file(str(settings)), locked=CALIBRATE_OPTION_FIELDS)
     model_path = str(model) if model else None
     if adapt:
         adapted = _adapt_to_episode(episode, out / "adapt", model, adapt_steps)
