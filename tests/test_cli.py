@@ -131,6 +131,7 @@ def test_bad_options(tmp_path):
     _assert_one_line_error(run_cli("calibrate", str(tmp_path / "ep"), "--out", str(tmp_path / "o"), "--settings", str(bad)), "unknown setting frame_doubtful_consensus")
     bad.write_text("mode: single\n")
     _assert_one_line_error(run_cli("calibrate", str(tmp_path / "ep"), "--out", str(tmp_path / "o"), "--settings", str(bad)), "setting mode has its own command-line option")
+    _assert_one_line_error(run_cli("calibrate-all", str(tmp_path), "--out", str(tmp_path / "o"), "--settings", str(bad)), "setting mode has its own command-line option")
     _assert_one_line_error(run_cli("selftrain", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "run")), "no episodes")
     _assert_one_line_error(run_cli("convert", str(tmp_path), "--format", "ctrnetx-panda", "--out", str(tmp_path / "ep")), "info.json")
 

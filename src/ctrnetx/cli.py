@@ -313,12 +313,17 @@ def calibrate_all_cmd(
     workers: Optional[int] = typer.Option(None, help="ray without --address: CPUs of the local Ray (default: all)."),
     threads: Optional[int] = typer.Option(None, help="CPU threads per episode (default: all locally, 1 per Ray task)."),
     outline: bool = typer.Option(True, help="Align the robot's rendered outline with image edges after the keypoint PnP (batch: the episode pose; single: each frame's pose)."),
+    settings: Optional[Path] = typer.Option(None, help="YAML/JSON file of further calibration settings (CalibrationConfig fields), as for calibrate; a result made with other settings is calibrated again."),
 ) -> None:
     """Calibrate every episode under a folder; resumable, bad episodes are recorded, not fatal."""
+    from ctrnetx.overrides import apply_overrides, read_settings_file
     from ctrnetx.pipeline.calibrate import CalibrationConfig
     from ctrnetx.pipeline.many import calibrate_all
 
-    r = calibrate_all(str(root), str(out), CalibrationConfig(mode=mode, visibility=visibility, outline=outline), str(model) if model else None, overlays, engine=engine, address=address, workers=workers, threads=threads)
+    cfg = CalibrationConfig(mode=mode, visibility=visibility, outline=outline)
+    if settings:
+        cfg = apply_overrides(cfg, read_settings_file(str(settings)), locked=("mode", "visibility", "outline"))
+    r = calibrate_all(str(root), str(out), cfg, str(model) if model else None, overlays, engine=engine, address=address, workers=workers, threads=threads)
     if r["skipped"]:
         typer.echo(f"{r['skipped']} episode(s) already calibrated with these settings and this model: kept")
     if r["redone"]:
