@@ -3,6 +3,8 @@ robot's image edges, leaves a pose alone when the image has no edges, and its pa
 their docstrings say."""
 
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -175,6 +177,31 @@ def test_each_frame_keeps_the_candidate_whose_outline_lies_on_edges(episode_dir,
         assert [chosen[i] for i in frames] == [want] * len(frames) and record["chosen"] == {f"c{want}": len(frames)}
         for i in frames:
             assert episode_errors(out[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02
+
+
+def test_a_frame_fitted_off_the_edges_is_fitted_again_from_the_wider_starts(episode_dir, panda):
+    """A frame's only candidate is 25 % too far, beyond what its fit pulls back: with the wider
+    starts (the depth scales of the episode alignment) its fit from depth x0.8 wins and ends near
+    the truth; without them the frame ends where its fit ended, far off."""
+    from ctrnetx.pipeline.outline import align_frames
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T_far = T_true.copy()
+    T_far[:3, 3] *= 1.25
+    none = np.zeros(1, bool)
+    frames = [0, 5]
+    candidates = [[("far", T_far.copy(), none)] if i in frames else [] for i in range(len(ep))]
+    args = (np.zeros((len(ep), 1, 3)), np.zeros((len(ep), 1, 2)))
+    base = OutlineConfig(frame_keypoint_weight=0.0, start_rotations_deg=())
+    _, plain, plain_record, _ = align_frames(ep, panda, candidates, *args, base)
+    chosen, wide, record, shares = align_frames(ep, panda, candidates, *args, replace(base, frame_wide_starts_below=0.95))
+    assert "wide_starts" not in plain_record
+    assert record["wide_starts"] == {"below_judged_share": 0.95, "min_gain": base.frame_wide_starts_min_gain, "frames": 2, "won": 2}
+    assert record["candidates_fitted"] == 2 * (1 + len(base.start_depth_scales)) and record["chosen"] == {"far": 2}
+    for i in frames:
+        assert episode_errors(plain[i], T_true, panda, ep.joints[i:i + 1])["add_m"] > 0.05
+        assert episode_errors(wide[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02
 
 
 def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):

@@ -118,6 +118,12 @@ class CalibrationConfig:
     # `outline_supersample` times finer than the image (`OutlineConfig.frame_supersample_rounds`;
     # off: better on synthetic episodes, worse on real footage, error budget)
     outline_frame_supersample_rounds: int = 0
+    # single mode: a frame whose best fit has less than this share of its outline on edges within
+    # `outline_frame_judge_within_px` is fitted again from each candidate moved to the episode
+    # alignment's starts, and the highest share wins (`OutlineConfig.frame_wide_starts_below`;
+    # the batch start from single frames does not use it); 0: never
+    outline_frame_wide_starts_below: float = 0.0
+    outline_frame_wide_starts_min_gain: float = 0.05  # ... by at least this much more of the share
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -734,7 +740,8 @@ def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
     from ctrnetx.pipeline.outline import OutlineConfig
 
     return OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=pixel_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px,
-                         frame_judge_within_px=cfg.outline_frame_judge_within_px or None, render_supersample=cfg.outline_supersample, frame_supersample_rounds=cfg.outline_frame_supersample_rounds)
+                         frame_judge_within_px=cfg.outline_frame_judge_within_px or None, render_supersample=cfg.outline_supersample, frame_supersample_rounds=cfg.outline_frame_supersample_rounds,
+                         frame_wide_starts_below=cfg.outline_frame_wide_starts_below, frame_wide_starts_min_gain=cfg.outline_frame_wide_starts_min_gain)
 
 
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:
@@ -745,7 +752,7 @@ def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: De
 
     from ctrnetx.pipeline.outline import align_frames, representative_frames
 
-    ocfg = frame_outline_config(cfg, pixel_scale)
+    ocfg = replace(frame_outline_config(cfg, pixel_scale), frame_wide_starts_below=0.0)
     frames = representative_frames(episode.joints, ocfg.start_frames)
     sub = SimpleNamespace(uv=det.uv[frames], confidence=det.confidence[frames])
     reasons: list = [None] * len(frames)

@@ -164,6 +164,17 @@ class OutlineConfig:
     # lowered it on real footage (panda_1 55.7 -> 55.3, its windows 56.1 -> 55.7; error budget):
     # the synthetic episodes are rendered with the meshes the outline uses, the real robot is not
     frame_supersample_rounds: int = 0
+    # A frame whose best fit has less than this share of its outline on edges within
+    # frame_judge_within_px is also fitted from each candidate moved to the episode alignment's
+    # starts (its translation scaled by start_depth_scales, turned by start_rotations_deg about the
+    # camera's x and y axes through the robot's centre), and the fit with the highest judged share
+    # wins. A fit can only reach what lies near its start (from the reference pose a frame's fit
+    # holds the pose, from 50 mm away it often does not: bench/frame_basins.py). 0: never.
+    frame_wide_starts_below: float = 0.0
+    # ... and a fit from a moved start replaces the frame's fit only with at least this much more
+    # of its outline on edges within frame_judge_within_px: in real clutter a pose a few
+    # centimetres off finds almost as many edges (panda_1's frames 178-183: 0.87 against 0.84)
+    frame_wide_starts_min_gain: float = 0.05
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
     # panda_1 and the tuning and held-out synthetic episodes, docs/pipeline.md): for smaller moves the same
@@ -732,6 +743,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     records = []
     wins: dict[str, int] = {}
     fits = 0
+    widened, moved_wins = 0, 0  # frames fitted from the wider starts too; frames where one of them won
     shares: list[float | None] = [None] * n
     aligner = OutlineAligner(robot, cfg)
     try:
@@ -747,6 +759,21 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                     best = (judged, j, T, rec, share)
                 if judged >= 1.0:
                     break  # no later candidate can have more of its outline on edges (ties keep the first)
+            moved = False
+            if best[0] < cfg.frame_wide_starts_below:
+                needed = best[0] + cfg.frame_wide_starts_min_gain
+                centre = robot_centre(robot, episode.joints[i][None])
+                for j, (label, T0, used) in enumerate(candidates[i]):
+                    for _, T_start in start_poses(T0, centre, cfg.start_depth_scales, cfg.start_rotations_deg)[1:]:
+                        T, rec = aligner.align_frame(T_start, episode.joints[i], image, intr, points[i][used], uv[i][used])
+                        fits += 1
+                        judged = float(rec["judged_share_after"] if rec["kept"] else rec["judged_share_before"])
+                        if judged >= needed and judged > best[0]:
+                            share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                            best = (judged, j, T, rec, share)
+                            moved = True
+                widened += 1
+                moved_wins += int(moved)
             _, chosen[i], out[i], rec, shares[i] = best
             label = candidates[i][chosen[i]][0]
             wins[label] = wins.get(label, 0) + 1
@@ -755,6 +782,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
         aligner.close()
     kept = [r for r in records if r["kept"]]
     summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "judge_within_px": cfg.frame_judge_within_px, "chosen": wins, "candidates_fitted": fits, "renders": aligner.renders}
+    if cfg.frame_wide_starts_below > 0:
+        summary["wide_starts"] = {"below_judged_share": cfg.frame_wide_starts_below, "min_gain": cfg.frame_wide_starts_min_gain, "frames": widened, "won": moved_wins}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
