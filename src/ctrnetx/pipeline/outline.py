@@ -712,7 +712,11 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
 def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str, np.ndarray, np.ndarray]]], points: np.ndarray, uv: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[int | None], list[np.ndarray | None], dict, list[float | None]]:
     """Single-frame mode: refine each frame's candidate poses on its own outline and the keypoints
     each rests on (`OutlineAligner.align_frame`), and keep the candidate with most of its outline
-    on image edges within `cfg.frame_judge_within_px` (the first on a tie).
+    on image edges within `cfg.frame_judge_within_px` (the first on a tie). With
+    `cfg.frame_wide_starts_below`, a frame whose best fit has less than that share is also fitted
+    from each candidate moved to the episode alignment's starts (`start_poses`); such a fit wins with
+    `cfg.frame_wide_starts_min_gain` more of the share than the frame's best fit (a fit that does not
+    gain over its own moved start returns that start, as `align_frame` does).
 
     `candidates[i]`: frame i's candidates `(label, T (4, 4), used (K,))`, a pose and the keypoints
     its PnP used; empty where PnP gave none. `points (T, K, 3)` keypoints in the base frame (m),
@@ -721,7 +725,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     median share of the outline on edges within the final search radius before / after (kept
     frames), the judge radius, how often each label won, candidates fitted (a frame stops at a
     candidate with all of its outline on edges within the judge radius: none after it could win),
-    renders, seconds) and each frame's share of the outline on edges within the final search
+    renders, seconds; `wide_starts`: the frames fitted from the moved starts and those a moved
+    start won, when on) and each frame's share of the outline on edges within the final search
     radius at its returned pose (what the frame's verdict reads)."""
     from tqdm import tqdm
 
