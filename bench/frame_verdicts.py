@@ -45,7 +45,7 @@ def frame_cues(path: str, model, model_path: str | None, cfg: CalibrationConfig,
     rows = []
     for i, (T, v) in enumerate(zip(cal.T_frames, cal.frame_verdicts)):
         if T is not None:
-            rows.append({"add_m": add_error(T, T_true, dream[i]), "confidence": v["confidence"], "edge_share": v.get("edge_share", np.nan), "keypoints": int(cal.used[i].sum()),
+            rows.append({"add_m": add_error(T, T_true, dream[i]), "confidence": np.nan if v["confidence"] is None else v["confidence"], "edge_share": v.get("edge_share", np.nan), "keypoints": int(cal.used[i].sum()),
                          "consensus_m": v.get("consensus_m", np.nan)})
     return rows
 

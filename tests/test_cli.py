@@ -246,10 +246,15 @@ def test_single_mode_prints_and_writes_a_verdict_per_frame(good_episode, tmp_pat
     assert all(fr["verdict"]["label"] in ("usable", "doubtful") and "edge_share" in fr["verdict"] for fr in posed)
     assert f"frames: {counts['usable']} usable, {counts['doubtful']} doubtful" in r.stdout
     chosen = res["frame_outline"]["chosen"]
-    assert sum(chosen.values()) == len(posed) and set(chosen) <= {"all keypoints", "without end_effector"}
+    assert sum(chosen.values()) == len(posed) and set(chosen) <= {"all keypoints", "without end_effector", "tracked outline"}
     assert all(fr["keypoints_from"] in chosen for fr in posed)
     n = chosen.get("without end_effector", 0)
     assert (f"{n} frame poses rest on the keypoints without end_effector" in r.stdout) == (n > 0)
+    track = res["frame_outline"].get("track")
+    assert (track is not None) == res["settings"]["outline_frame_track"]
+    if track:
+        assert f"{track['won']} of {track['frames']} frames took the fit from the pose of the frame before" in r.stdout
+        assert track["without_pnp_pose"] == chosen.get("tracked outline", 0)
 
 
 def test_calibrate_on_a_dataset_root_says_it_holds_episodes(good_episode, tmp_path):

@@ -204,6 +204,32 @@ def test_a_frame_fitted_off_the_edges_is_fitted_again_from_the_wider_starts(epis
         assert episode_errors(wide[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02
 
 
+def test_frames_in_time_order_are_also_fitted_from_the_frame_befores_pose(episode_dir, panda):
+    """Frame 0's candidate is close to the truth, frame 1's is 25 % too far (beyond its fit's
+    reach), frame 2 and later have none. With the track, frame 1's fit from frame 0's pose wins
+    and every later frame gets the tracked pose, all near the truth; without it frame 1 stays
+    far off and the frames without candidates get no pose."""
+    from ctrnetx.pipeline.outline import align_frames
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T_far = T_true.copy()
+    T_far[:3, 3] *= 1.25
+    none = np.zeros(1, bool)
+    candidates = [[("near", _moved(T_true, 1.0, 0.01), none)], [("far", T_far, none)]] + [[] for _ in range(len(ep) - 2)]
+    args = (np.zeros((len(ep), 1, 3)), np.zeros((len(ep), 1, 2)))
+    base = OutlineConfig(frame_keypoint_weight=0.0)
+    chosen, plain, plain_record, _ = align_frames(ep, panda, candidates, *args, base)
+    assert "track" not in plain_record and plain[2:] == [None] * (len(ep) - 2)
+    assert episode_errors(plain[1], T_true, panda, ep.joints[1:2])["add_m"] > 0.05
+    chosen, tracked, record, shares = align_frames(ep, panda, candidates, *args, replace(base, frame_track=True))
+    assert chosen[:2] == [0, 0] and chosen[2:] == [None] * (len(ep) - 2)
+    assert record["track"]["frames"] == len(ep) - 1 and record["track"]["won"] == len(ep) - 1 and record["track"]["without_pnp_pose"] == len(ep) - 2
+    assert record["frames_with_pose"] == len(ep) and all(s >= base.frame_track_alone_edge_share for s in shares[2:])
+    for i in range(len(ep)):
+        assert episode_errors(tracked[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02, i
+
+
 def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):
     ep = load_episode(episode_dir, panda.joint_names)
     T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])

@@ -128,8 +128,9 @@ def test_single_frames_also_get_a_candidate_without_the_tool_parts_keypoints(epi
         assert (cal.used[i] & tool).any() == (s == "all keypoints")
     # a frame stops at a candidate with its whole outline on edges within the judge radius (the
     # first wins ties): the second is fitted exactly where the first did not reach 1. Judged
-    # within the final search radius, that share is the one the frame's verdict records
-    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(mode="single", bootstrap=0, outline_frame_judge_within_px=0))
+    # within the final search radius, that share is the one the frame's verdict records (without
+    # the track, whose fits from the frame before's pose would add to the count)
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(mode="single", bootstrap=0, outline_frame_judge_within_px=0, outline_frame_track=False))
     assert cal.summary["frame_outline"]["judge_within_px"] is None
     whole_first = sum(1 for r in cal.frame_records() if r["keypoints_from"] == "all keypoints" and r["verdict"]["edge_share"] >= 1.0)
     assert whole_first > 0 and cal.summary["frame_outline"]["candidates_fitted"] == 2 * len(ep) - whole_first

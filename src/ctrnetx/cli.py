@@ -85,7 +85,7 @@ def synth(
 
 
 # CalibrationConfig fields that `ctrnetx calibrate` sets from its own options (refused in --settings)
-CALIBRATE_OPTION_FIELDS = ("mode", "visibility", "confidence_threshold", "refine", "refine_steps", "outline", "outline_starts", "frame_without_tool_part", "detect_zoom_below")
+CALIBRATE_OPTION_FIELDS = ("mode", "visibility", "confidence_threshold", "refine", "refine_steps", "outline", "outline_starts", "frame_without_tool_part", "outline_frame_track", "detect_zoom_below")
 
 
 @app.command("calibrate")
@@ -104,15 +104,20 @@ def calibrate_cmd(
     outline_starts: bool = typer.Option(True, help="batch: try copies of the keypoint estimate scaled in depth and turned across the view as starts for the outline alignment (about 8-20 s of it)."),
     zoom: bool = typer.Option(True, help="Detect again on a crop around a robot that spans less than 40 % of the image (a far camera), so that the network sees it at the size it was trained on; where the first pass finds no robot in most frames, search for it on tiles first."),
     tool_part_check: bool = typer.Option(True, help="single, with the outline: also solve each frame without the keypoints of the part the tool is mounted on (a foreign tool) and keep whichever pose puts more of its outline on image edges."),
+    track: Optional[bool] = typer.Option(None, "--track/--no-track", help="single, with the outline: frames in time order; also fit each frame from the pose of the frame before it (it wins where it fits the frame's outline better, or still fits it where the frame's own pose jumps away), and give frames without a PnP pose that pose where it fits their outline. --no-track: every frame on its own (as the paper's single-frame numbers). Default: CalibrationConfig.outline_frame_track."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, where the detections agree with it or the rendered robot shows a keypoint, and the rendered robot's silhouette as mask target; synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
     settings: Optional[Path] = typer.Option(None, help="YAML/JSON file of further calibration settings (fields of ctrnetx.pipeline.calibrate.CalibrationConfig), e.g. {frame_doubtful_consensus_m: 0} for a camera that moves in single mode; calibration.json records them under settings."),
 ) -> None:
     """Estimate T_cam_base for one episode and write calibration.json plus overlays."""
+    import dataclasses
+
     from ctrnetx.overrides import apply_overrides, read_settings_file
     from ctrnetx.pipeline.calibrate import CalibrationConfig, calibrate_episode
 
     cfg = CalibrationConfig(mode=mode, visibility=visibility, confidence_threshold=confidence, refine=refine, refine_steps=refine_steps, outline=outline, outline_starts=outline_starts, frame_without_tool_part=tool_part_check, detect_zoom_below=CalibrationConfig.detect_zoom_below if zoom else 0.0)
+    if track is not None:
+        cfg = dataclasses.replace(cfg, outline_frame_track=track)
     if settings:
         cfg = apply_overrides(cfg, read_settings_file(str(settings)), locked=CALIBRATE_OPTION_FIELDS)
     model_path = str(model) if model else None
@@ -280,9 +285,15 @@ def _print_calibration(res: dict) -> None:
         o = res["frame_outline"]
         typer.echo(f"outline: {o['frames_kept']} of {o['frames_with_pose']} frame poses refined on their own outline and keypoints "
                    f"(kept where at least {100 * o['min_edge_gain']:.0f} % more of the outline lies on edges{_within_words(o.get('judge_within_px'))}; {o['seconds']:.1f} s)")
-        others = {k: n for k, n in o.get("chosen", {}).items() if k != "all keypoints"}
+        from ctrnetx.pipeline.outline import TRACKED_LABEL
+
+        others = {k: n for k, n in o.get("chosen", {}).items() if k not in ("all keypoints", TRACKED_LABEL)}
         if others:
             typer.echo("outline: " + ", ".join(f"{n} frame poses rest on the keypoints {k}" for k, n in others.items()) + " (their outline lay better on edges than with all keypoints)")
+        if "track" in o:
+            t = o["track"]
+            typer.echo(f"outline: {t['won']} of {t['frames']} frames took the fit from the pose of the frame before, {t['without_pnp_pose']} of them without a PnP pose of their own "
+                       "(frames in time order; --no-track: each frame on its own)")
     if "frame_verdicts" in res:
         v = res["frame_verdicts"]
         cues = "mean keypoint confidence and outline on edges" if v["edge_share_measured"] else "mean keypoint confidence (outline off)"

@@ -124,6 +124,20 @@ class CalibrationConfig:
     # the batch start from single frames does not use it); 0: never
     outline_frame_wide_starts_below: float = 0.0
     outline_frame_wide_starts_min_gain: float = 0.05  # ... by at least this much more of the share
+    # single mode: each frame is also fitted from the pose of the frame before it (frames in time
+    # order: a fixed camera, or one that moves little between frames), which wins with
+    # outline_frame_track_min_gain more of the judged share, or with outline_frame_track_hold_share
+    # of it where the frame's own fit moves the robot more than outline_frame_track_jump_m; a frame
+    # without a PnP pose gets that fit where outline_frame_track_alone_edge_share of its outline
+    # lies on edges within the final search radius (`OutlineConfig.frame_track`;
+    # the batch start from single frames does not use it). Single-frame AUC on panda_1 55.7 ->
+    # 85.7, 16 held-out synthetic episodes 52.7 -> 63.9 (docs/pipeline.md, frames in time order).
+    # False: each frame independent of the others (the single frames of the paper's tables)
+    outline_frame_track: bool = True
+    outline_frame_track_min_gain: float = 0.02
+    outline_frame_track_hold_share: float = 0.95
+    outline_frame_track_jump_m: float = 0.1
+    outline_frame_track_alone_edge_share: float = 0.6
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -490,15 +504,18 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     edges (None: not measured, the outline is off) and how far (m) its pose puts the robot's
     keypoints from where the episode's other frames put them (`consensus_distances`; None: too
     few frames with a pose). There is no "good": among the frames that pass, no cue separates the
-    precise from the rest (`bench/frame_verdicts.py`)."""
+    precise from the rest (`bench/frame_verdicts.py`). A NaN confidence: the pose rests on no
+    keypoints (the frame before's pose fitted to this frame's outline, `TRACKED_LABEL`)."""
     reasons = []
-    if confidence < cfg.frame_doubtful_confidence:
+    if not np.isfinite(confidence):
+        reasons.append("it rests on no keypoints (no PnP pose: the frame before's pose fitted to this frame's outline)")
+    elif confidence < cfg.frame_doubtful_confidence:
         reasons.append(f"the keypoints it rests on have a mean confidence of {confidence:.2f} (doubtful below {cfg.frame_doubtful_confidence:g})")
     if edge_share is not None and edge_share < cfg.frame_doubtful_edge_share:
         reasons.append(f"{100 * edge_share:.0f} % of the robot's rendered outline lies on image edges (doubtful below {100 * cfg.frame_doubtful_edge_share:.0f} %)")
     if consensus_m is not None and cfg.frame_doubtful_consensus_m > 0 and consensus_m > cfg.frame_doubtful_consensus_m:
         reasons.append(f"its pose puts the robot {1000 * consensus_m:.0f} mm from where the other frames' poses put it (doubtful above {1000 * cfg.frame_doubtful_consensus_m:.0f} mm; the camera is taken as fixed)")
-    record = {"label": "doubtful" if reasons else "usable", "reasons": reasons, "confidence": round(float(confidence), 4)}
+    record = {"label": "doubtful" if reasons else "usable", "reasons": reasons, "confidence": round(float(confidence), 4) if np.isfinite(confidence) else None}
     if edge_share is not None:
         record["edge_share"] = round(float(edge_share), 4)
     if consensus_m is not None:
@@ -640,7 +657,11 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         for i, j in enumerate(chosen):
             if j is not None:
                 frame_sources[i], _, used[i] = candidates[i][j]
-        conf = [float(det.confidence[i][used[i]].mean()) if T is not None else 0.0 for i, T in enumerate(T_frames)]
+            elif T_frames[i] is not None:  # no PnP pose: the frame before's pose fitted to this frame's outline
+                from ctrnetx.pipeline.outline import TRACKED_LABEL
+
+                frame_sources[i], reasons[i] = TRACKED_LABEL, None
+        conf = [(float(det.confidence[i][used[i]].mean()) if used[i].any() else float("nan")) if T is not None else 0.0 for i, T in enumerate(T_frames)]
         # the frames the model's own cues trust set the consensus the third cue compares with
         trusted = [T is not None and frame_verdict(conf[i], shares[i], cfg)["label"] == "usable" for i, T in enumerate(T_frames)]
         consensus = consensus_distances(T_frames, kp3d, trusted)
@@ -741,7 +762,10 @@ def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
 
     return OutlineConfig(ignore_tool=cfg.outline_ignore_tool, rerender_px=cfg.outline_rerender_px, pixel_scale=pixel_scale, fine_loss_scale_px=cfg.outline_fine_loss_scale_px,
                          frame_judge_within_px=cfg.outline_frame_judge_within_px or None, render_supersample=cfg.outline_supersample, frame_supersample_rounds=cfg.outline_frame_supersample_rounds,
-                         frame_wide_starts_below=cfg.outline_frame_wide_starts_below, frame_wide_starts_min_gain=cfg.outline_frame_wide_starts_min_gain)
+                         frame_wide_starts_below=cfg.outline_frame_wide_starts_below, frame_wide_starts_min_gain=cfg.outline_frame_wide_starts_min_gain,
+                         frame_track=cfg.outline_frame_track, frame_track_min_gain=cfg.outline_frame_track_min_gain,
+                         frame_track_hold_share=cfg.outline_frame_track_hold_share, frame_track_jump_m=cfg.outline_frame_track_jump_m,
+                         frame_track_alone_edge_share=cfg.outline_frame_track_alone_edge_share)
 
 
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:
@@ -752,7 +776,7 @@ def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: De
 
     from ctrnetx.pipeline.outline import align_frames, representative_frames
 
-    ocfg = replace(frame_outline_config(cfg, pixel_scale), frame_wide_starts_below=0.0)
+    ocfg = replace(frame_outline_config(cfg, pixel_scale), frame_wide_starts_below=0.0, frame_track=False)
     frames = representative_frames(episode.joints, ocfg.start_frames)
     sub = SimpleNamespace(uv=det.uv[frames], confidence=det.confidence[frames])
     reasons: list = [None] * len(frames)

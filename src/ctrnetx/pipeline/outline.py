@@ -175,6 +175,21 @@ class OutlineConfig:
     # of its outline on edges within frame_judge_within_px: in real clutter a pose a few
     # centimetres off finds almost as many edges (panda_1's frames 178-183: 0.87 against 0.84)
     frame_wide_starts_min_gain: float = 0.05
+    # Frames in time order (a fixed camera, or one that moves little from frame to frame): each
+    # frame is also fitted from the pose returned for the frame before it, with the keypoints of
+    # the frame's best candidate, and that fit wins with frame_track_min_gain more of the judged
+    # share, or with at least frame_track_hold_share of it where the frame's own fit puts the
+    # robot's centre more than frame_track_jump_m from where the tracked fit puts it (the tracked
+    # pose still fits this frame's outline, while a far pose's small outline can find edges
+    # everywhere in a close-up). A frame without a PnP pose gets the tracked fit, on its outline
+    # alone, where at least frame_track_alone_edge_share of that lies on edges within the final
+    # search radius (the share the frame's verdict reads; 0.6 is where it turns doubtful). False:
+    # frames independent of each other.
+    frame_track: bool = False
+    frame_track_min_gain: float = 0.02
+    frame_track_hold_share: float = 0.95
+    frame_track_jump_m: float = 0.1
+    frame_track_alone_edge_share: float = 0.6
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
     # panda_1 and the tuning and held-out synthetic episodes, docs/pipeline.md): for smaller moves the same
@@ -709,6 +724,9 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     return T, record
 
 
+TRACKED_LABEL = "tracked outline"  # `align_frames`: a frame without candidates posed from the frame before's pose, on its outline alone
+
+
 def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str, np.ndarray, np.ndarray]]], points: np.ndarray, uv: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[int | None], list[np.ndarray | None], dict, list[float | None]]:
     """Single-frame mode: refine each frame's candidate poses on its own outline and the keypoints
     each rests on (`OutlineAligner.align_frame`), and keep the candidate with most of its outline
@@ -716,7 +734,11 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     `cfg.frame_wide_starts_below`, a frame whose best fit has less than that share is also fitted
     from each candidate moved to the episode alignment's starts (`start_poses`); such a fit wins with
     `cfg.frame_wide_starts_min_gain` more of the share than the frame's best fit (a fit that does not
-    gain over its own moved start returns that start, as `align_frame` does).
+    gain over its own moved start returns that start, as `align_frame` does). With
+    `cfg.frame_track` (frames in time order), each frame is also fitted from the pose returned for
+    the frame before it (see `OutlineConfig.frame_track`), and a frame without candidates after
+    the first with one gets that fit, on its outline alone, where at least
+    `cfg.frame_track_alone_edge_share` of it lies on edges (its chosen index stays None).
 
     `candidates[i]`: frame i's candidates `(label, T (4, 4), used (K,))`, a pose and the keypoints
     its PnP used; empty where PnP gave none. `points (T, K, 3)` keypoints in the base frame (m),
@@ -725,9 +747,11 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     median share of the outline on edges within the final search radius before / after (kept
     frames), the judge radius, how often each label won, candidates fitted (a frame stops at a
     candidate with all of its outline on edges within the judge radius: none after it could win),
-    renders, seconds; `wide_starts`: the frames fitted from the moved starts and those a moved
-    start won, when on) and each frame's share of the outline on edges within the final search
-    radius at its returned pose (what the frame's verdict reads)."""
+    renders, seconds; `chosen` counts the frames posed without candidates as `TRACKED_LABEL`;
+    `wide_starts`: the frames fitted from the moved starts and those a moved start won, when on;
+    `track`: the frames fitted from the frame before's pose, those it won, and of those the frames
+    without candidates, when on) and each frame's share of the outline on edges within the final
+    search radius at its returned pose (what the frame's verdict reads)."""
     from tqdm import tqdm
 
     cfg = cfg or OutlineConfig()
@@ -735,7 +759,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     n = len(candidates)
     chosen: list[int | None] = [None] * n
     out: list[np.ndarray | None] = [None] * n
-    todo = [i for i, c in enumerate(candidates) if c]
+    first = next((i for i, c in enumerate(candidates) if c), n)
+    todo = [i for i, c in enumerate(candidates) if c or (cfg.frame_track and i > first)]
     dist = episode.distortion
     if dist is not None and np.any(dist != 0):
         # the images are undistorted before their edges are used: so are the detections
@@ -749,12 +774,27 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     wins: dict[str, int] = {}
     fits = 0
     widened, moved_wins = 0, 0  # frames fitted from the wider starts too; frames where one of them won
+    tracked, track_wins, outline_only = 0, 0, 0  # frames fitted from the frame before's pose; where it won; of those, frames without a PnP pose
+    previous: np.ndarray | None = None  # the pose returned for the last frame with one
     shares: list[float | None] = [None] * n
     aligner = OutlineAligner(robot, cfg)
     try:
         for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
             image = episode_frames(episode, [i], size)[0]
             best = None
+            if not candidates[i]:  # only with the track: no PnP pose, the frame before's pose on this outline
+                T, rec = aligner.align_frame(previous, episode.joints[i], image, intr, points[i][:0], uv[i][:0])
+                fits += 1
+                tracked += 1
+                share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                if share >= cfg.frame_track_alone_edge_share:
+                    out[i] = previous = T
+                    shares[i] = share
+                    track_wins += 1
+                    outline_only += 1
+                    wins[TRACKED_LABEL] = wins.get(TRACKED_LABEL, 0) + 1
+                    records.append(rec)
+                continue
             for j, (label, T0, used) in enumerate(candidates[i]):
                 T, rec = aligner.align_frame(T0, episode.joints[i], image, intr, points[i][used], uv[i][used])
                 fits += 1
@@ -779,16 +819,33 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                             moved = True
                 widened += 1
                 moved_wins += int(moved)
+            if cfg.frame_track and previous is not None:
+                j = best[1]
+                used = candidates[i][j][2]
+                T, rec = aligner.align_frame(previous, episode.joints[i], image, intr, points[i][used], uv[i][used])
+                fits += 1
+                judged = float(rec["judged_share_after"] if rec["kept"] else rec["judged_share_before"])
+                tracked += 1
+                centre = robot_centre(robot, episode.joints[i][None])
+                jump = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - best[2][:3, :3] @ centre - best[2][:3, 3]))
+                if judged >= best[0] + cfg.frame_track_min_gain or (judged >= cfg.frame_track_hold_share and jump > cfg.frame_track_jump_m):
+                    share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                    best = (judged, j, T, rec, share)
+                    track_wins += 1
             _, chosen[i], out[i], rec, shares[i] = best
+            previous = out[i]
             label = candidates[i][chosen[i]][0]
             wins[label] = wins.get(label, 0) + 1
             records.append(rec)
     finally:
         aligner.close()
     kept = [r for r in records if r["kept"]]
-    summary = {"frames_with_pose": len(todo), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "judge_within_px": cfg.frame_judge_within_px, "chosen": wins, "candidates_fitted": fits, "renders": aligner.renders}
+    summary = {"frames_with_pose": sum(T is not None for T in out), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "judge_within_px": cfg.frame_judge_within_px, "chosen": wins, "candidates_fitted": fits, "renders": aligner.renders}
     if cfg.frame_wide_starts_below > 0:
         summary["wide_starts"] = {"below_judged_share": cfg.frame_wide_starts_below, "min_gain": cfg.frame_wide_starts_min_gain, "frames": widened, "won": moved_wins}
+    if cfg.frame_track:
+        summary["track"] = {"min_gain": cfg.frame_track_min_gain, "hold_share": cfg.frame_track_hold_share, "jump_m": cfg.frame_track_jump_m, "alone_edge_share": cfg.frame_track_alone_edge_share,
+                            "frames": tracked, "won": track_wins, "without_pnp_pose": outline_only}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
