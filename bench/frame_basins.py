@@ -1,6 +1,7 @@
 """Whether a single frame's outline holds the right pose, and how close a start must be to reach
-it: per frame, single mode's candidates (PnP, then the fit to the frame's outline and keypoints),
-the same fit started from the reference pose, and from the reference pose moved away from it.
+it: per frame, single mode's candidates (PnP, then the fit to the frame's outline and keypoints;
+each frame on its own, as with `--no-track`), the same fit started from the reference pose, and
+from the reference pose moved away from it.
 
     python bench/frame_basins.py DIR [DIR ...] [--model M] [--cache C] [--blocks 0:178 178:200 200:275] [--every 6] [--offsets 25 50 100 200] [--tries 3] [--per-frame]
 
