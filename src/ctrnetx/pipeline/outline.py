@@ -724,6 +724,12 @@ def align_outline(episode: Episode, robot: Robot, T0: np.ndarray, cfg: OutlineCo
     return T, record
 
 
+def _returned_share(rec: dict, kind: str) -> float:
+    """The share of an `OutlineAligner.align_frame` record (`kind` "judged" or "edge") at the pose
+    it returned: after the fit where it was kept, else at its start."""
+    return float(rec[f"{kind}_share_after"] if rec["kept"] else rec[f"{kind}_share_before"])
+
+
 TRACKED_LABEL = "tracked outline"  # `align_frames`: a frame without candidates posed from the frame before's pose, on its outline alone
 
 
@@ -786,7 +792,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                 T, rec = aligner.align_frame(previous, episode.joints[i], image, intr, points[i][:0], uv[i][:0])
                 fits += 1
                 tracked += 1
-                share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                share = _returned_share(rec, "edge")
                 if share >= cfg.frame_track_alone_edge_share:
                     out[i] = previous = T
                     shares[i] = share
@@ -798,8 +804,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
             for j, (label, T0, used) in enumerate(candidates[i]):
                 T, rec = aligner.align_frame(T0, episode.joints[i], image, intr, points[i][used], uv[i][used])
                 fits += 1
-                judged = float(rec["judged_share_after"] if rec["kept"] else rec["judged_share_before"])
-                share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                judged = _returned_share(rec, "judged")
+                share = _returned_share(rec, "edge")
                 if best is None or judged > best[0]:
                     best = (judged, j, T, rec, share)
                 if judged >= 1.0:
@@ -812,9 +818,9 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                     for _, T_start in start_poses(T0, centre, cfg.start_depth_scales, cfg.start_rotations_deg)[1:]:
                         T, rec = aligner.align_frame(T_start, episode.joints[i], image, intr, points[i][used], uv[i][used])
                         fits += 1
-                        judged = float(rec["judged_share_after"] if rec["kept"] else rec["judged_share_before"])
+                        judged = _returned_share(rec, "judged")
                         if judged >= needed and judged > best[0]:
-                            share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                            share = _returned_share(rec, "edge")
                             best = (judged, j, T, rec, share)
                             moved = True
                 widened += 1
@@ -824,12 +830,12 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                 used = candidates[i][j][2]
                 T, rec = aligner.align_frame(previous, episode.joints[i], image, intr, points[i][used], uv[i][used])
                 fits += 1
-                judged = float(rec["judged_share_after"] if rec["kept"] else rec["judged_share_before"])
+                judged = _returned_share(rec, "judged")
                 tracked += 1
                 centre = robot_centre(robot, episode.joints[i][None])
                 jump = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - best[2][:3, :3] @ centre - best[2][:3, 3]))
                 if judged >= best[0] + cfg.frame_track_min_gain or (judged >= cfg.frame_track_hold_share and jump > cfg.frame_track_jump_m):
-                    share = float(rec["edge_share_after"] if rec["kept"] else rec["edge_share_before"])
+                    share = _returned_share(rec, "edge")
                     best = (judged, j, T, rec, share)
                     track_wins += 1
             _, chosen[i], out[i], rec, shares[i] = best
