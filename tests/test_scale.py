@@ -53,10 +53,10 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def calibrated(dataset, tmp_path_factory):
-    """`calibrate_all` on the dataset with the default settings: its output folder (read, never
-    written, by the tests that use it)."""
+    """`calibrate_all` on the dataset with the default settings, one thread per episode (as a Ray
+    task runs): its output folder (read, never written, by the tests that use it)."""
     out = tmp_path_factory.mktemp("calibrated")
-    calibrate_all(str(dataset), str(out), CalibrationConfig(), progress=False)
+    calibrate_all(str(dataset), str(out), CalibrationConfig(), progress=False, threads=1)
     return out
 
 
@@ -70,22 +70,22 @@ def _poses(out) -> dict:
     return poses
 
 
-def test_ray_gives_the_same_poses_as_local_and_resumes(dataset, tmp_path):
+def test_ray_gives_the_same_poses_as_local_and_resumes(dataset, calibrated, tmp_path):
     pytest.importorskip("ray")
     root = tmp_path / "root"
     shutil.copytree(dataset / "ep0_true", root / "a")
     shutil.copytree(dataset / "ep1_true", root / "b")
     shutil.copytree(dataset / "ep0_true", root / "broken")
     os.remove(root / "broken" / "camera.json")
-    cfg = CalibrationConfig(bootstrap=5)
-    # one thread per episode on both engines (Ray's default): the same float sums in the network
-    local = calibrate_all(str(root), str(tmp_path / "local"), cfg, progress=False, threads=1)
+    cfg = CalibrationConfig()
+    # one thread per episode on both engines (Ray's default, and the local fixture's): the same
+    # float sums in the network
     ray = calibrate_all(str(root), str(tmp_path / "ray"), cfg, progress=False, engine="ray", workers=2)
-    assert local["calibrated"] == ray["calibrated"] == 2 and local["failed"] == ray["failed"] == 1
-    p_local, p_ray = _poses(tmp_path / "local"), _poses(tmp_path / "ray")
-    assert sorted(p_local) == sorted(p_ray) == ["a", "b"]
-    for name in p_local:
-        assert np.allclose(p_local[name], p_ray[name], atol=1e-9, rtol=0), name
+    assert ray["calibrated"] == 2 and ray["failed"] == 1
+    p_local, p_ray = _poses(calibrated), _poses(tmp_path / "ray")
+    assert sorted(p_ray) == ["a", "b"]
+    for name, local_name in (("a", "ep0_true"), ("b", "ep1_true")):
+        assert np.allclose(p_local[local_name], p_ray[name], atol=1e-9, rtol=0), name
     with open(tmp_path / "ray" / "summary.csv") as f:
         rows = {r["episode"]: r for r in csv.DictReader(f)}
     assert rows["broken"]["status"] == "error" and "camera" in rows["broken"]["reason"]
@@ -109,13 +109,17 @@ def test_engine_options_are_checked():
         list(map_tasks(math.sqrt, [1.0], address="auto"))
 
 
-def test_audit_flags_moved_extrinsics_and_agrees_with_true_ones(dataset, tmp_path):
-    r = audit(str(dataset), str(tmp_path / "audit"), CalibrationConfig(), progress=False)
+VERDICTS = {"ep0_true": "agree", "ep1_true": "agree", "ep0_moved": "dataset suspect", "ep1_moved": "dataset suspect"}
+
+
+def test_audit_flags_moved_extrinsics_and_agrees_with_true_ones(dataset, calibrated, tmp_path):
+    first = _poses(calibrated)
+    assert len(first) == 4
+    r = audit(str(dataset), str(tmp_path / "audit"), CalibrationConfig(), results=str(calibrated), progress=False)
     with open(r["csv"]) as f:
         rows = {row["episode"]: row for row in csv.DictReader(f)}
-    assert {k: v["verdict"] for k, v in rows.items()} == {
-        "ep0_true": "agree", "ep1_true": "agree", "ep0_moved": "dataset suspect", "ep1_moved": "dataset suspect",
-    }
+    assert {k: v["verdict"] for k, v in rows.items()} == VERDICTS
+    assert r["counts"]["agree"] == 2 and r["counts"]["dataset suspect"] == 2
     for name in ("ep0_moved", "ep1_moved"):
         row = rows[name]
         assert float(row["mask_iou_ours"]) > float(row["mask_iou_dataset"]) or float(row["keypoints_agree_ours"]) > float(row["keypoints_agree_dataset"])
@@ -123,22 +127,26 @@ def test_audit_flags_moved_extrinsics_and_agrees_with_true_ones(dataset, tmp_pat
     with open(r["report"]) as f:
         report = f.read()
     assert "ep0_moved" in report and "pictures/" in report
+    assert _poses(calibrated) == first  # the results are read, not rewritten
 
 
-def test_audit_on_ray_gives_the_same_verdicts(dataset, tmp_path):
+def test_audit_without_results_calibrates_each_episode_itself(dataset, tmp_path):
+    root = tmp_path / "root"
+    for name in ("ep1_true", "ep1_moved"):
+        shutil.copytree(dataset / name, root / name)
+    r = audit(str(root), str(tmp_path / "audit"), CalibrationConfig(), progress=False)
+    with open(r["csv"]) as f:
+        rows = {row["episode"]: row for row in csv.DictReader(f)}
+    assert {k: v["verdict"] for k, v in rows.items()} == {k: VERDICTS[k] for k in rows} and len(rows) == 2
+    assert float(rows["ep1_true"]["translation_diff_mm"]) < 30.0 < float(rows["ep1_moved"]["translation_diff_mm"])
+
+
+def test_audit_on_ray_gives_the_same_verdicts(dataset, calibrated, tmp_path):
     pytest.importorskip("ray")
-    r = audit(str(dataset), str(tmp_path / "audit"), CalibrationConfig(), progress=False, engine="ray", workers=2)
+    r = audit(str(dataset), str(tmp_path / "audit"), CalibrationConfig(), results=str(calibrated), progress=False, engine="ray", workers=2)
     with open(r["csv"]) as f:
         verdicts = {row["episode"]: row["verdict"] for row in csv.DictReader(f)}
-    assert verdicts == {"ep0_true": "agree", "ep1_true": "agree", "ep0_moved": "dataset suspect", "ep1_moved": "dataset suspect"}
-
-
-def test_audit_reuses_calibrate_all_results(dataset, calibrated, tmp_path):
-    first = _poses(calibrated)
-    assert len(first) == 4
-    r = audit(str(dataset), str(tmp_path / "audit"), CalibrationConfig(), results=str(calibrated), progress=False)
-    assert r["counts"]["agree"] == 2 and r["counts"]["dataset suspect"] == 2
-    assert _poses(calibrated) == first  # read, not rewritten
+    assert verdicts == VERDICTS
 
 
 def test_audit_needs_dataset_extrinsics(tmp_path, dataset):
