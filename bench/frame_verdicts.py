@@ -89,12 +89,12 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for c in (0.2, 0.25, 0.3, 0.35):
         for e in (0.5, 0.6, 0.7, 0.8):
-            flag = (conf < c) | (edge < e)
+            flag = (conf < c) | np.isnan(conf) | (edge < e)  # NaN: the pose rests on no keypoints, always doubtful
             print(f"| {c:g} | {e:g} | {100 * flag.mean():.0f}% | {share(flag, far)} | {share(flag, ~far)} | {med(flag)} / {med(~flag)} |")
     print(f"\nwith the consensus cue (default {1000 * cfg.frame_doubtful_consensus_m:g} mm), alone and beside the default confidence and edge-share thresholds:")
     print("| consensus above mm | cues | flagged | far frames flagged | others flagged | median ADD mm flagged / unflagged |")
     print("|---|---|---|---|---|---|")
-    others = (conf < cfg.frame_doubtful_confidence) | (edge < cfg.frame_doubtful_edge_share)
+    others = (conf < cfg.frame_doubtful_confidence) | np.isnan(conf) | (edge < cfg.frame_doubtful_edge_share)
     for m in (20, 30, 50, 80, 100, 150):
         for name, flag in (("consensus alone", cons > m / 1000), ("all three", (cons > m / 1000) | others)):
             print(f"| {m:g} | {name} | {100 * flag.mean():.0f}% | {share(flag, far)} | {share(flag, ~far)} | {med(flag)} / {med(~flag)} |")

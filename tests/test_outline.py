@@ -230,6 +230,39 @@ def test_frames_in_time_order_are_also_fitted_from_the_frame_befores_pose(episod
         assert episode_errors(tracked[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02, i
 
 
+def test_a_robot_standing_still_is_not_fitted_again_from_the_frame_befores_pose(episode_dir, panda):
+    """Three identical frames with the same candidate: each frame's own fit ends where the frame
+    before's did, so the tracked fit (which would start there) is skipped and counted; with the
+    skip off it runs."""
+    from ctrnetx.pipeline.outline import align_frames
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    still = replace(ep, image_names=[ep.image_names[0]] * 3, joints=ep.joints[[0, 0, 0]])
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    candidates = [[("near", _moved(T_true, 1.0, 0.01), np.zeros(1, bool))] for _ in range(3)]
+    args = (np.zeros((3, 1, 3)), np.zeros((3, 1, 2)))
+    base = OutlineConfig(frame_keypoint_weight=0.0, frame_track=True)
+    _, poses, record, _ = align_frames(still, panda, candidates, *args, base)
+    assert record["track"]["skipped_at_own_fit"] == 2 and record["track"]["frames"] == 0 and record["candidates_fitted"] == 3
+    assert np.array_equal(poses[1], poses[0]) and np.array_equal(poses[2], poses[0])
+    _, _, record, _ = align_frames(still, panda, candidates, *args, replace(base, frame_track_skip_within_px=0.0))
+    assert record["track"]["skipped_at_own_fit"] == 0 and record["track"]["frames"] == 2 and record["candidates_fitted"] == 5
+
+
+def test_poses_that_project_the_keypoints_within_a_radius_count_as_the_same_start(panda):
+    from ctrnetx.pipeline.outline import _same_start
+
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    T = np.eye(4)
+    T[2, 3] = 1.0
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.05, 0.2], [-0.1, 0.1, -0.1]])
+    near, far = T.copy(), T.copy()
+    near[0, 3] += 0.0005  # 0.15 px at 1 m
+    far[0, 3] += 0.005  # 1.5 px
+    assert _same_start(T, near, points, K, 0.5) and not _same_start(T, far, points, K, 0.5)
+    assert not _same_start(T, T, points, K, 0.0)  # 0: never the same
+
+
 def test_a_frame_without_edges_keeps_its_pose(episode_dir, panda):
     ep = load_episode(episode_dir, panda.joint_names)
     T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])

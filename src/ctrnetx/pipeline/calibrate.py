@@ -138,6 +138,9 @@ class CalibrationConfig:
     outline_frame_track_hold_share: float = 0.95
     outline_frame_track_jump_m: float = 0.1
     outline_frame_track_alone_edge_share: float = 0.6
+    # ... and not fitted from the frame before's pose where that pose already puts the frame's
+    # keypoints within this many px of the frame's own fit (a robot standing still; 0: never skipped)
+    outline_frame_track_skip_within_px: float = 0.5
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -765,7 +768,7 @@ def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
                          frame_wide_starts_below=cfg.outline_frame_wide_starts_below, frame_wide_starts_min_gain=cfg.outline_frame_wide_starts_min_gain,
                          frame_track=cfg.outline_frame_track, frame_track_min_gain=cfg.outline_frame_track_min_gain,
                          frame_track_hold_share=cfg.outline_frame_track_hold_share, frame_track_jump_m=cfg.outline_frame_track_jump_m,
-                         frame_track_alone_edge_share=cfg.outline_frame_track_alone_edge_share)
+                         frame_track_alone_edge_share=cfg.outline_frame_track_alone_edge_share, frame_track_skip_within_px=cfg.outline_frame_track_skip_within_px)
 
 
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:

@@ -190,6 +190,10 @@ class OutlineConfig:
     frame_track_hold_share: float = 0.95
     frame_track_jump_m: float = 0.1
     frame_track_alone_edge_share: float = 0.6
+    # ... and the tracked fit is skipped where the frame before's pose puts every keypoint of the
+    # frame within this many px (times the pixel scale) of where the frame's own best fit puts it:
+    # that fit would start where the frame's own fit ended (a robot standing still). 0: never skipped.
+    frame_track_skip_within_px: float = 0.5
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
     # panda_1 and the tuning and held-out synthetic episodes, docs/pipeline.md): for smaller moves the same
@@ -730,6 +734,16 @@ def _returned_share(rec: dict, kind: str) -> float:
     return float(rec[f"{kind}_share_after"] if rec["kept"] else rec[f"{kind}_share_before"])
 
 
+def _same_start(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray, K: np.ndarray, within_px: float) -> bool:
+    """Whether poses `T_a` and `T_b (4, 4)` project every point of `points (K, 3)` (base frame, m)
+    within `within_px` of each other under `K (3, 3)` (pinhole; the fit's working view)."""
+    if within_px <= 0:
+        return False
+    uv_a, _ = project_with_depth(T_a, K, points)
+    uv_b, _ = project_with_depth(T_b, K, points)
+    return bool(np.all(np.linalg.norm(uv_a - uv_b, axis=-1) <= within_px))
+
+
 TRACKED_LABEL = "tracked outline"  # `align_frames`: a frame without candidates posed from the frame before's pose, on its outline alone
 
 
@@ -742,7 +756,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     `cfg.frame_wide_starts_min_gain` more of the share than the frame's best fit (a fit that does not
     gain over its own moved start returns that start, as `align_frame` does). With
     `cfg.frame_track` (frames in time order), each frame is also fitted from the pose returned for
-    the frame before it (see `OutlineConfig.frame_track`), and a frame without candidates after
+    the frame before it (see `OutlineConfig.frame_track`; not where that pose lies within
+    `cfg.frame_track_skip_within_px` of the frame's own fit), and a frame without candidates after
     the first with one gets that fit, on its outline alone, where at least
     `cfg.frame_track_alone_edge_share` of it lies on edges (its chosen index stays None).
 
@@ -755,8 +770,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     candidate with all of its outline on edges within the judge radius: none after it could win),
     renders, seconds; `chosen` counts the frames posed without candidates as `TRACKED_LABEL`;
     `wide_starts`: the frames fitted from the moved starts and those a moved start won, when on;
-    `track`: the frames fitted from the frame before's pose, those it won, and of those the frames
-    without candidates, when on) and each frame's share of the outline on edges within the final
+    `track`: the frames fitted from the frame before's pose, those it won, of those the frames
+    without candidates, and the frames not fitted from it since it lay at their own fit, when on) and each frame's share of the outline on edges within the final
     search radius at its returned pose (what the frame's verdict reads)."""
     from tqdm import tqdm
 
@@ -780,7 +795,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     wins: dict[str, int] = {}
     fits = 0
     widened, moved_wins = 0, 0  # frames fitted from the wider starts too; frames where one of them won
-    tracked, track_wins, outline_only = 0, 0, 0  # frames fitted from the frame before's pose; where it won; of those, frames without a PnP pose
+    tracked, track_wins, outline_only, track_skipped = 0, 0, 0, 0  # frames fitted from the frame before's pose; where it won; of those, frames without a PnP pose; frames where it would start at the frame's own fit
     previous: np.ndarray | None = None  # the pose returned for the last frame with one
     shares: list[float | None] = [None] * n
     aligner = OutlineAligner(robot, cfg)
@@ -825,7 +840,9 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                             moved = True
                 widened += 1
                 moved_wins += int(moved)
-            if cfg.frame_track and previous is not None:
+            if cfg.frame_track and previous is not None and _same_start(previous, best[2], points[i], intr.K, cfg.frame_track_skip_within_px * aligner.pixel_scale(intr)):
+                track_skipped += 1
+            elif cfg.frame_track and previous is not None:
                 j = best[1]
                 used = candidates[i][j][2]
                 T, rec = aligner.align_frame(previous, episode.joints[i], image, intr, points[i][used], uv[i][used])
@@ -851,7 +868,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
         summary["wide_starts"] = {"below_judged_share": cfg.frame_wide_starts_below, "min_gain": cfg.frame_wide_starts_min_gain, "frames": widened, "won": moved_wins}
     if cfg.frame_track:
         summary["track"] = {"min_gain": cfg.frame_track_min_gain, "hold_share": cfg.frame_track_hold_share, "jump_m": cfg.frame_track_jump_m, "alone_edge_share": cfg.frame_track_alone_edge_share,
-                            "frames": tracked, "won": track_wins, "without_pnp_pose": outline_only}
+                            "skip_within_px": cfg.frame_track_skip_within_px, "frames": tracked, "won": track_wins, "without_pnp_pose": outline_only, "skipped_at_own_fit": track_skipped}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
