@@ -225,6 +225,7 @@ def test_frames_in_time_order_are_also_fitted_from_the_frame_befores_pose(episod
     chosen, tracked, record, shares = align_frames(ep, panda, candidates, *args, replace(base, frame_track=True))
     assert chosen[:2] == [0, 0] and chosen[2:] == [None] * (len(ep) - 2)
     assert record["track"]["frames"] == len(ep) - 1 and record["track"]["won"] == len(ep) - 1 and record["track"]["without_pnp_pose"] == len(ep) - 2
+    assert record["track"]["won_frames"] == list(range(1, len(ep)))
     assert record["frames_with_pose"] == len(ep) and all(s >= base.frame_track_alone_edge_share for s in shares[2:])
     for i in range(len(ep)):
         assert episode_errors(tracked[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02, i

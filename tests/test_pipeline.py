@@ -166,6 +166,32 @@ def test_frame_verdict_names_each_cue_below_its_threshold():
     assert frame_verdict(0.5, 0.9, cfg, consensus_m=0.01) == {"label": "usable", "reasons": [], "confidence": 0.5, "edge_share": 0.9, "consensus_m": 0.01}
 
 
+def test_a_tracked_frame_after_a_usable_one_is_not_doubtful_for_its_keypoints_confidence():
+    """A pose fitted from the usable frame before's pose, whose outline lies on edges, is usable
+    despite keypoints of low confidence (or none); its outline, the consensus, or a doubtful
+    frame before still make it doubtful. In an episode the chain runs in time order."""
+    from ctrnetx.pipeline.calibrate import _chained_frame_verdicts
+
+    cfg = CalibrationConfig()
+    assert frame_verdict(0.1, 0.97, cfg)["label"] == "doubtful"
+    v = frame_verdict(0.1, 0.97, cfg, tracked_from_usable=True)
+    assert v["label"] == "usable" and v["carried_from_frame_before"] and v["confidence"] == 0.1
+    assert frame_verdict(float("nan"), 0.97, cfg, tracked_from_usable=True)["label"] == "usable"
+    assert frame_verdict(float("nan"), 0.97, cfg)["label"] == "doubtful"
+    assert frame_verdict(0.1, 0.9, cfg, tracked_from_usable=True)["label"] == "doubtful"  # under frame_tracked_usable_edge_share
+    assert frame_verdict(0.1, 0.97, cfg, consensus_m=0.2, tracked_from_usable=True)["label"] == "doubtful"
+    T = np.eye(4)
+    # frame 0 confident; 1 and 2 tracked with weak keypoints; 3 has no pose; 4 tracked from 2;
+    # 5 confident but off the edges; 6 tracked from that doubtful frame
+    poses = [T, T, T, None, T, T, T]
+    conf = [0.6, 0.1, 0.1, 0.0, 0.1, 0.6, 0.1]
+    shares = [0.97, 0.97, 0.97, None, 0.97, 0.3, 0.97]
+    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {1, 2, 4, 6}, cfg)]
+    assert labels == ["usable", "usable", "usable", None, "usable", "doubtful", "doubtful"]
+    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {2, 4, 6}, cfg)]
+    assert labels == ["usable", "doubtful", "doubtful", None, "doubtful", "doubtful", "doubtful"]
+
+
 def test_a_frame_whose_pose_disagrees_with_the_others_is_doubtful(episode_dir, panda):
     """Frame 3's detections are consistent but show the robot 10 cm further right and away than
     it is (a confident, wrong pose): the frame is flagged by how far it lies from the other

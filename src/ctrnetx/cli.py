@@ -297,7 +297,8 @@ def _print_calibration(res: dict) -> None:
     if "frame_verdicts" in res:
         v = res["frame_verdicts"]
         cues = "mean keypoint confidence and outline on edges" if v["edge_share_measured"] else "mean keypoint confidence (outline off)"
-        typer.echo(f"frames: {v['usable']} usable, {v['doubtful']} doubtful ({cues}; per frame in calibration.json); the episode pose is the mean of the {res['combined_from']}")
+        carried = f", {v['carried_from_frame_before']} of the usable ones on the usable frame before's pose and their own outline" if v.get("carried_from_frame_before") else ""
+        typer.echo(f"frames: {v['usable']} usable, {v['doubtful']} doubtful ({cues}{carried}; per frame in calibration.json); the episode pose is the mean of the {res['combined_from']}")
     if "refine" in res:
         r = res["refine"]
         typer.echo(f"refinement: soft IoU {r.get('soft_iou_before', float('nan')):.3f} -> {r.get('soft_iou_after', float('nan')):.3f} on {r['frames']} frames in {r.get('seconds', 0):.1f} s")

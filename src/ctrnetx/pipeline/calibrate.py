@@ -165,6 +165,14 @@ class CalibrationConfig:
     # with the others is wrong (needs 3 frames with a pose; 0 = off). Chosen on the tuning
     # episodes (model v11, `bench/frame_verdicts.py`)
     frame_doubtful_consensus_m: float = 0.08
+    # ... except that a frame whose pose is the fit from the pose of the frame before it (the
+    # track), where that frame is usable and at least this share of the frame's rendered outline
+    # lies on image edges, is not doubtful for the confidence of its keypoints (or for resting on
+    # none): its evidence is the frame before's keypoints and its own outline. Over 24 episodes
+    # (panda_1, its windows, tuning and held-out synthetic ones) none of the 107 frames more than
+    # 100 mm off that took the tracked fit passed (0.8-0.98 alike); panda_1's 91 close-up and
+    # wrist frames did (docs/pipeline.md, frames in time order). 1.01: never
+    frame_tracked_usable_edge_share: float = 0.95
     # single mode with the outline: each frame's pose is also solved without the keypoints of the
     # part the tool is mounted on (`Robot.tool_part`; a foreign tool hides or changes what is
     # around them), both candidates are fitted to the frame's outline, and the one with more of
@@ -501,16 +509,22 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     return {"label": label, "reasons": reasons}
 
 
-def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationConfig, consensus_m: float | None = None) -> dict:
+def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationConfig, consensus_m: float | None = None, tracked_from_usable: bool = False) -> dict:
     """A single frame's pose: `{"label": "usable" | "doubtful", "reasons": [...], ...}` from the
     mean confidence of the keypoints it rests on, the share of its rendered outline on image
     edges (None: not measured, the outline is off) and how far (m) its pose puts the robot's
     keypoints from where the episode's other frames put them (`consensus_distances`; None: too
     few frames with a pose). There is no "good": among the frames that pass, no cue separates the
     precise from the rest (`bench/frame_verdicts.py`). A NaN confidence: the pose rests on no
-    keypoints (the frame before's pose fitted to this frame's outline, `TRACKED_LABEL`)."""
+    keypoints (the frame before's pose fitted to this frame's outline, `TRACKED_LABEL`).
+    `tracked_from_usable`: the pose is the fit from the pose of the frame before, which is
+    usable; with at least `cfg.frame_tracked_usable_edge_share` of the outline on edges the
+    keypoints' confidence is then not held against it (`carried_from_frame_before` in the record)."""
     reasons = []
-    if not np.isfinite(confidence):
+    carried = tracked_from_usable and edge_share is not None and edge_share >= cfg.frame_tracked_usable_edge_share
+    if carried:
+        pass  # the frame before's keypoints and this frame's outline hold the pose
+    elif not np.isfinite(confidence):
         reasons.append("it rests on no keypoints (no PnP pose: the frame before's pose fitted to this frame's outline)")
     elif confidence < cfg.frame_doubtful_confidence:
         reasons.append(f"the keypoints it rests on have a mean confidence of {confidence:.2f} (doubtful below {cfg.frame_doubtful_confidence:g})")
@@ -519,11 +533,29 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     if consensus_m is not None and cfg.frame_doubtful_consensus_m > 0 and consensus_m > cfg.frame_doubtful_consensus_m:
         reasons.append(f"its pose puts the robot {1000 * consensus_m:.0f} mm from where the other frames' poses put it (doubtful above {1000 * cfg.frame_doubtful_consensus_m:.0f} mm; the camera is taken as fixed)")
     record = {"label": "doubtful" if reasons else "usable", "reasons": reasons, "confidence": round(float(confidence), 4) if np.isfinite(confidence) else None}
+    if carried:
+        record["carried_from_frame_before"] = True
     if edge_share is not None:
         record["edge_share"] = round(float(edge_share), 4)
     if consensus_m is not None:
         record["consensus_m"] = round(float(consensus_m), 4)
     return record
+
+
+def _chained_frame_verdicts(T_frames: list, conf: list[float], shares: list, consensus: list, tracked: set[int], cfg: CalibrationConfig) -> list[dict | None]:
+    """`frame_verdict` of every frame with a pose, in time order: a frame in `tracked` (its pose
+    is the fit from the pose of the last frame before it with one) is `tracked_from_usable` where
+    that frame's verdict is usable."""
+    verdicts: list[dict | None] = []
+    last_usable = False
+    for i, T in enumerate(T_frames):
+        if T is None:
+            verdicts.append(None)
+            continue
+        v = frame_verdict(conf[i], shares[i], cfg, consensus[i], tracked_from_usable=i in tracked and last_usable)
+        verdicts.append(v)
+        last_usable = v["label"] == "usable"
+    return verdicts
 
 
 MIN_CONSENSUS_FRAMES = 3  # frame poses needed before a frame is compared with the others
@@ -668,9 +700,10 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         # the frames the model's own cues trust set the consensus the third cue compares with
         trusted = [T is not None and frame_verdict(conf[i], shares[i], cfg)["label"] == "usable" for i, T in enumerate(T_frames)]
         consensus = consensus_distances(T_frames, kp3d, trusted)
-        frame_verdicts = [frame_verdict(conf[i], shares[i], cfg, consensus[i]) if T is not None else None for i, T in enumerate(T_frames)]
+        frame_verdicts = _chained_frame_verdicts(T_frames, conf, shares, consensus, set(summary.get("frame_outline", {}).get("track", {}).get("won_frames", ())), cfg)
         labels = [v["label"] for v in frame_verdicts if v is not None]
-        summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline), "consensus_measured": any(c is not None for c in consensus)}
+        summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline), "consensus_measured": any(c is not None for c in consensus),
+                                     "carried_from_frame_before": sum(bool(v and v.get("carried_from_frame_before")) for v in frame_verdicts)}
         posed = [T for T in T_frames if T is not None]
         usable = [T for T, v in zip(T_frames, frame_verdicts) if v is not None and v["label"] == "usable"]
         good = usable or posed  # the episode estimate: the usable frames' poses, else all

@@ -771,7 +771,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     renders, seconds; `chosen` counts the frames posed without candidates as `TRACKED_LABEL`;
     `wide_starts`: the frames fitted from the moved starts and those a moved start won, when on;
     `track`: the frames fitted from the frame before's pose, those it won, of those the frames
-    without candidates, and the frames not fitted from it since it lay at their own fit, when on) and each frame's share of the outline on edges within the final
+    without candidates, the frames not fitted from it since it lay at their own fit, and the
+    indices of the frames it won, when on) and each frame's share of the outline on edges within the final
     search radius at its returned pose (what the frame's verdict reads)."""
     from tqdm import tqdm
 
@@ -795,6 +796,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     wins: dict[str, int] = {}
     fits = 0
     widened, moved_wins = 0, 0  # frames fitted from the wider starts too; frames where one of them won
+    won_frames: list[int] = []  # the frames whose returned pose is the fit from the frame before's pose
     tracked, track_wins, outline_only, track_skipped = 0, 0, 0, 0  # frames fitted from the frame before's pose; where it won; of those, frames without a PnP pose; frames where it would start at the frame's own fit
     previous: np.ndarray | None = None  # the pose returned for the last frame with one
     shares: list[float | None] = [None] * n
@@ -813,6 +815,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                     shares[i] = share
                     track_wins += 1
                     outline_only += 1
+                    won_frames.append(i)
                     wins[TRACKED_LABEL] = wins.get(TRACKED_LABEL, 0) + 1
                     records.append(rec)
                 continue
@@ -855,6 +858,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                     share = _returned_share(rec, "edge")
                     best = (judged, j, T, rec, share)
                     track_wins += 1
+                    won_frames.append(i)
             _, chosen[i], out[i], rec, shares[i] = best
             previous = out[i]
             label = candidates[i][chosen[i]][0]
@@ -868,7 +872,8 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
         summary["wide_starts"] = {"below_judged_share": cfg.frame_wide_starts_below, "min_gain": cfg.frame_wide_starts_min_gain, "frames": widened, "won": moved_wins}
     if cfg.frame_track:
         summary["track"] = {"min_gain": cfg.frame_track_min_gain, "hold_share": cfg.frame_track_hold_share, "jump_m": cfg.frame_track_jump_m, "alone_edge_share": cfg.frame_track_alone_edge_share,
-                            "skip_within_px": cfg.frame_track_skip_within_px, "frames": tracked, "won": track_wins, "without_pnp_pose": outline_only, "skipped_at_own_fit": track_skipped}
+                            "skip_within_px": cfg.frame_track_skip_within_px, "frames": tracked, "won": track_wins, "without_pnp_pose": outline_only, "skipped_at_own_fit": track_skipped,
+                            "won_frames": won_frames}
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
