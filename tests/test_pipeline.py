@@ -83,7 +83,7 @@ def test_single_mode_flags_frames_on_weak_keypoints_and_pools_the_others(episode
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, cfg)
     labels = [v["label"] for v in cal.frame_verdicts]
     assert labels == ["doubtful"] * 7 + ["usable"] * (len(ep) - 7)
-    assert cal.summary["frame_verdicts"] == {"usable": len(ep) - 7, "doubtful": 7, "edge_share_measured": False, "consensus_measured": True}
+    assert cal.summary["frame_verdicts"] == {"usable": len(ep) - 7, "doubtful": 7, "edge_share_measured": False, "consensus_measured": True, "carried_from_frame_before": 0}
     # the consensus is that of the frames the other cues trust, not of the shifted majority
     assert all(v["consensus_m"] < 0.01 for v in cal.frame_verdicts[7:]) and all(v["consensus_m"] > 0.03 for v in cal.frame_verdicts[:7])
     assert cal.summary["combined_from"] == "usable frames"
