@@ -521,9 +521,10 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     usable; with at least `cfg.frame_tracked_usable_edge_share` of the outline on edges the
     keypoints' confidence is then not held against it (`carried_from_frame_before` in the record)."""
     reasons = []
+    # the frame before's keypoints and this frame's outline hold a carried pose: its own keypoints' confidence is not read
     carried = tracked_from_usable and edge_share is not None and edge_share >= cfg.frame_tracked_usable_edge_share
     if carried:
-        pass  # the frame before's keypoints and this frame's outline hold the pose
+        pass
     elif not np.isfinite(confidence):
         reasons.append("it rests on no keypoints (no PnP pose: the frame before's pose fitted to this frame's outline)")
     elif confidence < cfg.frame_doubtful_confidence:

@@ -299,6 +299,12 @@ def nearest_edges(gradient: tuple[np.ndarray, np.ndarray], uv: np.ndarray, norma
     return s[best].astype(np.float64) + 0.5 * np.clip(shift, -0.5, 0.5), found
 
 
+def _largest_shift_px(T_a: np.ndarray, T_b: np.ndarray, K: np.ndarray, points: np.ndarray) -> float:
+    """The largest distance (px) between the projections of `points (N, 3)` (base frame, m, N >= 1)
+    under poses `T_a` and `T_b (4, 4)` and `K (3, 3)` (pinhole)."""
+    return float(np.max(np.linalg.norm(project_with_depth(T_a, K, points)[0] - project_with_depth(T_b, K, points)[0], axis=-1)))
+
+
 def _apply(x: np.ndarray, T: np.ndarray) -> np.ndarray:
     """A small camera-frame correction `x = (rotation vector, translation m)` applied to `T`."""
     R = Rotation.from_rotvec(x[:3]).as_matrix()
@@ -383,7 +389,7 @@ class OutlineAligner:
             if not len(X):
                 moved = 0.0 if np.allclose(T, T_last) else np.inf
             else:
-                moved = float(np.max(np.linalg.norm(project_with_depth(T, intr.K, X)[0] - project_with_depth(T_last, intr.K, X)[0], axis=1)))
+                moved = _largest_shift_px(T, T_last, intr.K, X)
             if moved <= self.cfg.rerender_px * self.pixel_scale(intr):
                 return X, n, link
         ss = max(1, int(supersample))
@@ -736,12 +742,9 @@ def _returned_share(rec: dict, kind: str) -> float:
 
 def _same_start(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray, K: np.ndarray, within_px: float) -> bool:
     """Whether poses `T_a` and `T_b (4, 4)` project every point of `points (K, 3)` (base frame, m)
-    within `within_px` of each other under `K (3, 3)` (pinhole; the fit's working view)."""
-    if within_px <= 0:
-        return False
-    uv_a, _ = project_with_depth(T_a, K, points)
-    uv_b, _ = project_with_depth(T_b, K, points)
-    return bool(np.all(np.linalg.norm(uv_a - uv_b, axis=-1) <= within_px))
+    within `within_px` of each other under `K (3, 3)` (pinhole; the fit's working view); never
+    for `within_px` <= 0."""
+    return within_px > 0 and _largest_shift_px(T_a, T_b, K, points) <= within_px
 
 
 TRACKED_LABEL = "tracked outline"  # `align_frames`: a frame without candidates posed from the frame before's pose, on its outline alone
@@ -844,7 +847,7 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
                 widened += 1
                 moved_wins += int(moved)
             if cfg.frame_track and previous is not None and _same_start(previous, best[2], points[i], intr.K, cfg.frame_track_skip_within_px * aligner.pixel_scale(intr)):
-                track_skipped += 1
+                track_skipped += 1  # the fit would start where the frame's own fit ended
             elif cfg.frame_track and previous is not None:
                 j = best[1]
                 used = candidates[i][j][2]
