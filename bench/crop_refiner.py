@@ -1,7 +1,7 @@
 """Would a second stage that looks again at each keypoint on a small crop at full resolution be
 more precise than the keypoint network alone? A feasibility probe, not part of the pipeline.
 
-    python bench/crop_refiner.py --train D [--train D ...] --heldout D [--heldout D ...] [--episode EP] [--minutes 20] [--model M] [--crop 32] [--save F]
+    python bench/crop_refiner.py --train D [--train D ...] --heldout D [--heldout D ...] [--episode EP] [--minutes 20] [--model M] [--crop 32] [--channels 16] [--save F]
 
 For every visible keypoint whose first-stage detection (the shipped network, DARK) is confident
 (>= the pipeline's threshold) and lies within `crop / 2 - 4` px of its label, a `crop` x `crop`
@@ -180,6 +180,7 @@ def main() -> None:
     ap.add_argument("--model", default=None)
     ap.add_argument("--minutes", type=float, default=20.0)
     ap.add_argument("--crop", type=int, default=32)
+    ap.add_argument("--channels", type=int, default=16, help="channels at full resolution (twice that below)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episode", action="append", default=[], help="episodes with ground_truth.json to score on too (their reference projections as labels)")
     ap.add_argument("--save", default=None, help="write the trained refiner here (safetensors)")
@@ -194,7 +195,7 @@ def main() -> None:
     for path in [p for d in args.episode for p in find_episodes(d)]:
         held[episode_name(path)] = collect_windows(model, episode_batches(model, path), args.crop, thr)
     print(f"windows: {len(train['target'])} training, " + ", ".join(f"{len(v['target'])} {k}" for k, v in held.items()) + f" ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
-    net = CropRefiner(model.cfg.num_keypoints)
+    net = CropRefiner(model.cfg.num_keypoints, args.channels)
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
     rng = np.random.default_rng(args.seed)
     t1, step = time.perf_counter(), 0
@@ -218,7 +219,7 @@ def main() -> None:
         save_file(net.state_dict(), args.save)
     names = model.cfg.keypoint_names
     parts = {"base": ("base_", "link1_"), "arm": ("link2_", "link3_", "link4_", "link5_"), "end effector": ("link6_", "link7_")}
-    print(f"crop {args.crop} px, {step} steps of {STEP_BATCH} in {args.minutes:g} min, {len(train['target'])} training windows\n")
+    print(f"crop {args.crop} px, {args.channels} channels, {step} steps of {STEP_BATCH} in {args.minutes:g} min, {len(train['target'])} training windows\n")
     print("| windows | count | first stage: median / p90 px / PCK@3 | refined: median / p90 px / PCK@3 |")
     print("|---|---|---|---|")
     for name, h in held.items():
