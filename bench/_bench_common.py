@@ -4,6 +4,7 @@ against the projections of a reference pose, and the network mask against the si
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
 
@@ -12,11 +13,13 @@ import numpy as np
 import torch
 
 from ctrnetx.data.episode import Episode
+from ctrnetx.data.relabel import derive_keypoint_labels
 from ctrnetx.eval.metrics import mask_iou
 from ctrnetx.models.store import default_model_path
 from ctrnetx.geometry.intrinsics import project_with_depth
 from ctrnetx.pipeline.calibrate import CalibrationConfig, run_detection, search_config
 from ctrnetx.pipeline.detect import Detections
+from ctrnetx.robot.spec import load_robot
 
 
 def episode_parser(doc: str):
@@ -133,3 +136,22 @@ def mask_agreement(robot, episode: Episode, det: Detections, T_true: np.ndarray,
     iou = np.array([mask_iou(n, r) for n, r in zip(net, ref)])
     iou_arm = np.array([mask_iou(n & ~z, r & ~z) for n, r, z in zip(net, ref, zone)])
     return {"frames": len(idx), "median_iou": float(np.median(iou)), "p10_iou": float(np.percentile(iou, 10)), "median_iou_without_tool_zone": float(np.median(iou_arm))}
+
+
+def dataset_robot(meta_path: str, cache: dict):
+    """The robot of the synthetic dataset that holds frame `meta_path` (OUT/frames/SSS/NNNNNN.json),
+    loaded once per dataset into `cache`."""
+    manifest = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(meta_path))), "dataset.json")
+    if manifest not in cache:
+        with open(manifest) as f:
+            cache[manifest] = load_robot(json.load(f)["robot"])
+    return cache[manifest]
+
+
+def frame_labels(robot, meta: dict, seg: np.ndarray, set_name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A synthetic frame's labels of `set_name`: the stored ones, else derived from its joints,
+    camera and segmentation (`data.relabel`). `uv (K, 2)` px, `in_frame (K,)` (finite and in the
+    image), `occluded (K,)`."""
+    lab = meta["keypoints"].get(set_name) or derive_keypoint_labels(robot, meta, seg, set_name)
+    uv = np.asarray(lab["uv"], dtype=np.float64)
+    return uv, np.asarray(lab["in_frame"], bool) & np.all(np.isfinite(uv), axis=1), np.asarray(lab["occluded"], bool)

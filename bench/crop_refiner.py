@@ -31,13 +31,12 @@ from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _bench_common import episode_name, reference_projections  # noqa: E402
+from _bench_common import dataset_robot, episode_name, frame_labels, reference_projections  # noqa: E402
 
 from ctrnetx.codecs.heatmap import HeatmapCodec  # noqa: E402
 from ctrnetx.data.episode import find_episodes, load_episode, robot_ref_of  # noqa: E402
 from ctrnetx.data.frames import list_frames
 from ctrnetx.data.io import read_image, read_mask
-from ctrnetx.data.relabel import derive_keypoint_labels
 from ctrnetx.eval.episode_eval import load_ground_truth
 from ctrnetx.models.inference import inference_model
 from ctrnetx.models.store import load_model
@@ -63,16 +62,10 @@ def dataset_batches(model, folders: list[str]):
             with open(f) as fh:
                 meta = json.load(fh)
             images.append(read_image(f[: -len(".json")] + ".jpg"))
-            lab = meta["keypoints"].get(model.cfg.keypoint_set)
-            if lab is None:
-                manifest = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(f))), "dataset.json")
-                if manifest not in robots:
-                    with open(manifest) as fh:
-                        robots[manifest] = load_robot(json.load(fh)["robot"])
-                lab = derive_keypoint_labels(robots[manifest], meta, read_mask(f[: -len(".json")] + "_seg.png"), model.cfg.keypoint_set)
-            uv = np.asarray(lab["uv"], dtype=np.float64)
+            robot = dataset_robot(f, robots)
+            uv, in_frame, occluded = frame_labels(robot, meta, read_mask(f[: -len(".json")] + "_seg.png"), model.cfg.keypoint_set)
             labels.append(uv)
-            usable.append(np.asarray(lab["in_frame"], bool) & ~np.asarray(lab["occluded"], bool) & np.all(np.isfinite(uv), axis=1))
+            usable.append(in_frame & ~occluded)
         print(f"  {start + len(chunk)} / {len(files)} frames", file=sys.stderr, end="\r")
         yield images, np.stack(labels), np.stack(usable)
     print(file=sys.stderr)

@@ -27,7 +27,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _bench_common import cached_detections, episode_name, reference_projections  # noqa: E402
+from _bench_common import cached_detections, dataset_robot, episode_name, frame_labels, reference_projections  # noqa: E402
 
 from ctrnetx.codecs.heatmap import HeatmapCodec  # noqa: E402
 from ctrnetx.data.episode import find_episodes, load_episode, robot_ref_of  # noqa: E402
@@ -73,18 +73,10 @@ def frame_records(model, folders: list[str], frames: int, min_confidence: float)
         size = network_input_size(model, w, h)
         sx, sy = size[0] / w, size[1] / h
         for j, (f, meta, seg) in enumerate(zip(chunk, metas, segs)):
-            manifest = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(f))), "dataset.json")
-            if manifest not in robots:
-                with open(manifest) as fh:
-                    robots[manifest] = load_robot(json.load(fh)["robot"])
-            robot = robots[manifest]
+            robot = dataset_robot(f, robots)
             kps = robot.keypoint_set(cfg.keypoint_set)
-            stored = meta["keypoints"].get(cfg.keypoint_set)
+            uv, in_frame, occluded = frame_labels(robot, meta, seg, cfg.keypoint_set)
             derived = derive_keypoint_labels(robot, meta, seg, cfg.keypoint_set)
-            lab = stored if stored is not None else derived
-            uv = np.asarray(lab["uv"], dtype=np.float64)
-            in_frame = np.asarray(lab["in_frame"], bool) & np.all(np.isfinite(uv), axis=1)
-            occluded = np.asarray(lab["occluded"], bool)
             visible = in_frame & ~occluded
             diff = det.uv[j] - uv
             rec["offset"].append(diff)
@@ -136,19 +128,20 @@ def row(label: str, s: dict, extra: str = "") -> str:
 HEAD = "| {} | keypoints | median px | p90 px | PCK@3 | PCK@5 | gross (> 20 px) | fine median px |{}\n|---|---|---|---|---|---|---|---|{}"
 
 
+def keypoint_bias(offsets: np.ndarray) -> tuple[float, float]:
+    """One keypoint's detections minus labels `(N, 2)` px -> |median offset| (bias) and the
+    median distance around it (spread)."""
+    b = np.median(offsets, 0)
+    return float(np.linalg.norm(b)), float(np.median(np.linalg.norm(offsets - b, axis=1)))
+
+
 def bias_spread(offset: np.ndarray, ok: np.ndarray) -> tuple[float, float]:
-    """Median over keypoints of |median offset| (bias) and of the median distance around it
-    (spread); keypoints with fewer than 5 detections are left out."""
-    biases, spreads = [], []
-    for k in range(offset.shape[1]):
-        m = ok[:, k]
-        if m.sum() < 5:
-            continue
-        d = offset[m, k]
-        b = np.median(d, 0)
-        biases.append(np.linalg.norm(b))
-        spreads.append(np.median(np.linalg.norm(d - b, axis=1)))
-    return float(np.median(biases)) if biases else float("nan"), float(np.median(spreads)) if spreads else float("nan")
+    """Median over keypoints of `keypoint_bias` of `offset (N, K, 2)` where `ok (N, K)`;
+    keypoints with fewer than 5 detections are left out."""
+    pairs = [keypoint_bias(offset[ok[:, k], k]) for k in range(offset.shape[1]) if ok[:, k].sum() >= 5]
+    if not pairs:
+        return float("nan"), float("nan")
+    return float(np.median([p[0] for p in pairs])), float(np.median([p[1] for p in pairs]))
 
 
 CONFIDENCE_BINS = ((0.1, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.01))
@@ -179,9 +172,8 @@ def print_frames(name: str, r: dict) -> None:
         m = vis[:, k]
         d = r["offset"][m, k]
         fine = d[np.linalg.norm(d, axis=1) <= GROSS_PX]
-        b = np.median(fine, 0) if len(fine) else np.array([np.nan, np.nan])
-        spread = float(np.median(np.linalg.norm(fine - b, axis=1))) if len(fine) else float("nan")
-        print(row(kname, summary(r["err"][m, k]), f" {np.linalg.norm(b):.2f} | {spread:.2f} |"))
+        b, spread = keypoint_bias(fine) if len(fine) else (float("nan"), float("nan"))
+        print(row(kname, summary(r["err"][m, k]), f" {b:.2f} | {spread:.2f} |"))
     print(f"\n### {name}: by the robot's height in the image (mask box)\n")
     print(HEAD.format("robot height px", " frames |", "---|"))
     edges = [0, 80, 120, 160, 200, 240, 10_000]
@@ -264,10 +256,9 @@ def main() -> None:
             for k, kname in enumerate(kps.names):
                 m = ok[:, k]
                 if m.sum() >= 5:
-                    bk = np.median(off[m, k], 0)
-                    sk = np.median(np.linalg.norm(off[m, k] - bk, axis=1))
-                    n_bias += int(np.linalg.norm(bk) > 4)
-                    per_kp_rows.append((episode_name(path), kname, kps.parts[k], int(m.sum()), float(np.median(err[m, k])), float(np.linalg.norm(bk)), float(sk)))
+                    bk, sk = keypoint_bias(off[m, k])
+                    n_bias += int(bk > 4)
+                    per_kp_rows.append((episode_name(path), kname, kps.parts[k], int(m.sum()), float(np.median(err[m, k])), bk, sk))
             print(row(episode_name(path), summary(err[ok]), f" {b:.2f} / {s:.2f} | {n_bias} |"))
             by_conf[episode_name(path)] = (err, det.confidence, inside)
         for name, (err, conf, inside) in by_conf.items():

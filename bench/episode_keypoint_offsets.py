@@ -85,20 +85,19 @@ def main() -> None:
         dream = robot.keypoints(torch.as_tensor(ep.joints, dtype=torch.float64), "dream").numpy()
         batch_mm = 1000 * float(np.mean([add_error(batch.T_cam_base, T_true, p) for p in dream]))
         moves = fit_offsets(robot, kps, ep.joints, ep.intrinsics.K, det.uv, det.confidence, batch.T_cam_base, cfg.confidence_threshold, args.prior_m)
-        moved = dataclasses.replace(kps, offsets=kps.offsets + moves)
+        moved = dataclasses.replace(kps, name=set_name + "_moved", offsets=kps.offsets + moves)
+        robot.keypoint_set_builders[moved.name] = lambda moved=moved: moved  # the robot is data: one more keypoint set
         cols = {}
         for label, ks in (("as defined", kps), ("moved", moved)):
-            robot._built_sets[set_name] = ks  # the robot's keypoint set, replaced for this run
             ref, inside = reference_projections(robot, ks, ep, T_true)
             ok = inside & (det.confidence >= cfg.confidence_threshold)
             err = np.linalg.norm(det.uv - ref, axis=-1)[ok]
             single = "-", "-"
             if not args.no_single:
-                s = calibrate_from_detections(ep, robot, set_name, parts, det, cfg_single)
+                s = calibrate_from_detections(ep, robot, ks.name, parts, det, cfg_single)
                 sm = summarize_add([add_error(T, T_true, p) for T, p in zip(s.T_frames, dream)])
                 single = f"{100 * sm['auc_add']:.1f}", f"{1000 * sm['median_add_m']:.1f}"
             cols[label] = (f"{np.median(err):.2f}", f"{np.percentile(err, 90):.1f}", f"{np.mean(err < 3):.2f}", *single)
-        robot._built_sets[set_name] = kps
         size = np.linalg.norm(moves, axis=1) * 1000
         a, b = cols["as defined"], cols["moved"]
         print(f"| {episode_name(path)} | {batch_mm:.1f} | {np.median(size):.0f} / {size.max():.0f} | " + " | ".join(f"{x} -> {y}" for x, y in zip(a, b)) + " |", flush=True)
