@@ -48,6 +48,7 @@ def _cache_key(model_path: str | None, episode_dir: str, cfg: CalibrationConfig)
     with open(path, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()[:16]
     fields = f"{digest}|{os.path.abspath(episode_dir)}|{cfg.decoder}" + (f"|{cfg.detect_input_scale:g}" if cfg.detect_input_scale != 1.0 else "") + (
+        "|scales" + ",".join(f"{x:g}" for x in cfg.detect_scales) if tuple(cfg.detect_scales) != (1.0,) else "") + (
         f"|zoom{cfg.detect_zoom_below:g}" + ("|track" if cfg.detect_track else "") if cfg.detect_zoom_below > 0 else "") + (
         f"|search{cfg.detect_search_below:g}:{cfg.detect_search_zoom:g}" if search_config(cfg) is not None else "")
     return hashlib.sha256(fields.encode()).hexdigest()[:20]

@@ -7,7 +7,7 @@ folder, frames per second of `detect` (one pass), of `detect_zoomed` (the second
 `ZoomConfig()`) and of `detect_zoomed` with a `RobotTrack` per episode (the pipeline's default:
 each batch detected straight on the crop around the robot of the batch before), on the first
 `--frames` images in time order, in batches of `--batch` within an episode (with a track: the
-first frame alone, `frame_batches`, as the pipeline does), 2 threads, after one warm-up batch;
+first frame alone, `frame_batches`, as the pipeline does), fused over `--scales`, 2 threads, after one warm-up batch;
 and how many frames were detected on a crop, and how many of those in one pass.
 """
 
@@ -43,9 +43,11 @@ def main() -> None:
     ap.add_argument("--model", default=None)
     ap.add_argument("--frames", type=int, default=160)
     ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--scales", default="1", help="comma-separated network input scales whose heatmaps are fused (`CalibrationConfig.detect_scales`)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model = load_model(args.model).eval()
+    scales = tuple(float(x) for x in args.scales.split(","))
     print("| folder | frames | one pass frames/s | with the second pass frames/s | tracked (default) frames/s | frames on a crop: untracked / tracked, of which in one pass |")
     print("|---|---|---|---|---|---|")
     for folder in args.dirs:
@@ -54,13 +56,13 @@ def main() -> None:
         rates, on_crop, one_pass = [], [0, 0], 0
         for how in ("one", "zoom", "track"):
             zoom = None if how == "one" else ZoomConfig()
-            detect_zoomed(model, episodes[0][: args.batch], zoom=zoom)  # warm-up
+            detect_zoomed(model, episodes[0][: args.batch], zoom=zoom, scales=scales)  # warm-up
             t0 = time.perf_counter()
             for images in episodes:
                 track = RobotTrack() if how == "track" else None
                 for frames in frame_batches(len(images), args.batch, track is not None):
                     batch = images[frames.start : frames.stop]
-                    d = detect(model, batch) if zoom is None else detect_zoomed(model, batch, zoom=zoom, track=track)
+                    d = detect(model, batch, scales=scales) if zoom is None else detect_zoomed(model, batch, zoom=zoom, track=track, scales=scales)
                     if zoom is not None:
                         on_crop[how == "track"] += int(d.zoomed.sum())
                 if track is not None:

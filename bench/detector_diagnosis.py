@@ -45,7 +45,7 @@ WINDOW_PX = 4  # half-size of the window whose pixels say what covers a point (9
 BATCH = 16
 
 
-def frame_records(model, folders: list[str], frames: int, min_confidence: float) -> dict:
+def frame_records(model, folders: list[str], frames: int, min_confidence: float, scales: tuple[float, ...] = (1.0,)) -> dict:
     """Detections against labels on up to `frames` synthetic frames of `folders`.
 
     Returns arrays over (frame, keypoint): `err` px, `visible`, `hidden` (in frame, labelled
@@ -68,7 +68,7 @@ def frame_records(model, folders: list[str], frames: int, min_confidence: float)
             stem = f[: -len(".json")]
             images.append(read_image(stem + ".jpg"))
             segs.append(read_mask(stem + "_seg.png"))
-        det = detect(model, images)
+        det = detect(model, images, scales=scales)
         h, w = images[0].shape[:2]
         size = network_input_size(model, w, h)
         sx, sy = size[0] / w, size[1] / h
@@ -195,18 +195,20 @@ def main() -> None:
     ap.add_argument("--cache", default=None, help="folder for cached detections of --episode")
     ap.add_argument("--model", default=None)
     ap.add_argument("--frames", type=int, default=300, help="frames per group of datasets")
+    ap.add_argument("--scales", default="1", help="comma-separated network input scales whose heatmaps are fused (`CalibrationConfig.detect_scales`)")
     args = ap.parse_args()
     if not args.heldout and not args.episode:
         ap.error("give --heldout and/or --episode")
     torch.set_num_threads(2)
     model = load_model(args.model)
     thr = CalibrationConfig().confidence_threshold
+    scales = tuple(float(x) for x in args.scales.split(","))
     groups = [("held-out frames", args.heldout)] + ([("training frames", args.train)] if args.train else [])
     recs = {}
     for name, folders in groups:
         if folders:
             print(f"{name}: {', '.join(folders)}", file=sys.stderr)
-            recs[name] = frame_records(model, folders, args.frames, thr)
+            recs[name] = frame_records(model, folders, args.frames, thr, scales)
 
     if recs:
         print("## Fit: training against held-out frames (visible labels, every detection)\n")
@@ -238,7 +240,7 @@ def main() -> None:
     if args.episode:
         print("\n## Real or reference-pose episodes (confident detections whose reference projection is in the frame)\n")
         print(HEAD.format("episode", " bias / spread px | keypoints with bias > 4 px |", "---|---|"))
-        cfg = CalibrationConfig()
+        cfg = CalibrationConfig(detect_scales=scales)
         per_kp_rows = []
         by_conf = {}
         for path in [p for d in args.episode for p in find_episodes(d)]:

@@ -487,3 +487,51 @@ def test_single_frames_give_the_episode_alignment_one_more_start(episode_dir, pa
     assert "single frames" in [r["start"] for r in cal.summary["outline"]["starts"]]
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, outline_frames_start=False))
     assert "single frames" not in [r["start"] for r in cal.summary["outline"]["starts"]]
+
+
+def test_multi_scale_detection_maps_every_scale_back_to_the_same_image_point(monkeypatch):
+    """`detect` with several `scales` runs the network at each input size and decodes the averaged
+    heatmaps: a network that puts each keypoint at the same image point at every size gives that
+    point back (within 0.15 px) in the original image's pixels, as one scale does; a keypoint the
+    scales disagree on (another place at each size) comes back with a lower confidence than one
+    they agree on."""
+    import types
+
+    import ctrnetx.pipeline.detect as detect_mod
+    from ctrnetx.codecs.heatmap import HeatmapCodec
+
+    W, H = 320, 240
+    agreed = np.array([[101.3, 57.8], [250.6, 190.2]])  # image px, pixel centres at integers
+    codec = HeatmapCodec(4, 8.0)
+
+    def network(x):
+        b, _, h, w = x.shape
+        uv = (agreed + 0.5) * np.array([w / W, h / H]) - 0.5  # the same image points in input px
+        moving = np.array([[40.0 + 0.1 * w, 30.0]])  # an input-px point: another image point at each size
+        pts = torch.as_tensor(np.concatenate([uv, moving])[None].repeat(b, 0), dtype=torch.float32)
+        hm = codec.encode(pts, torch.ones(b, 3, dtype=torch.bool), codec.heatmap_size(w, h))
+        return types.SimpleNamespace(heatmaps=hm, mask_logits=torch.zeros(b, 1, h // 4, w // 4), part_logits=torch.zeros(b, 2))
+
+    monkeypatch.setattr(detect_mod, "inference_model", lambda model: network)
+    model = types.SimpleNamespace(cfg=types.SimpleNamespace(stride=4, sigma_px=8.0, input_width=256, input_height=192))
+    image = np.zeros((H, W, 3), np.uint8)
+    one = detect_mod.detect(model, [image])
+    fused = detect_mod.detect(model, [image], scales=(1.0, 1.25, 1.5))
+    for det in (one, fused):
+        assert np.abs(det.uv[0, :2] - agreed).max() < 0.15, det.uv[0, :2]
+        assert det.mask_prob.shape == (1, 48, 64) and det.part_prob.shape == (1, 2)
+    assert fused.confidence[0, :2].min() > 0.9
+    assert fused.confidence[0, 2] < 0.8 * fused.confidence[0, :2].min()
+
+
+def test_detect_scales_outside_the_usable_range_are_refused_before_any_work():
+    """An empty `detect_scales` or one far outside the training size (a settings file's typo) is
+    an `InputError` naming the setting, raised before the episode is read."""
+    import types
+
+    from ctrnetx.errors import InputError
+    from ctrnetx.pipeline.calibrate import calibrate_and_detections
+
+    for bad in ((), (1.0, 12.0), (0.0,)):
+        with pytest.raises(InputError, match="detect_scales"):
+            calibrate_and_detections(None, None, types.SimpleNamespace(), CalibrationConfig(detect_scales=bad), progress=False)

@@ -126,11 +126,11 @@ def _audit_episode(task, cfg, audit_cfg, model_path, results, key, out) -> dict:
         zoom = zoom_config(full)
         # both passes per frame: the sampled frames are too far apart for a `RobotTrack`, so a
         # far robot's masks can differ slightly from those calibrate's tracked detection gave
-        det = detect_zoomed(model, imgs, full.decoder, full.detect_input_scale, zoom)
+        det = detect_zoomed(model, imgs, full.decoder, full.detect_input_scale, zoom, scales=tuple(full.detect_scales))
         if res.get("search_window") and zoom is not None:  # calibrate found the robot by a search
             missing = [int(j) for j in np.nonzero(robot_missing(det, zoom))[0]]
             if missing:
-                detect_in_window(model, [imgs[j] for j in missing], det, missing, tuple(res["search_window"]), zoom.min_keypoints, zoom.min_confidence, full.decoder, full.detect_input_scale)
+                detect_in_window(model, [imgs[j] for j in missing], det, missing, tuple(res["search_window"]), zoom.min_keypoints, zoom.min_confidence, full.decoder, full.detect_input_scale, tuple(full.detect_scales))
         mask_prob = det.mask_prob
     if res.get("T_cam_base") is None:
         return {"episode": task.rel, "verdict": "undecided", "reason": f"no pose of ours: {res.get('reason', 'calibration failed')}", "dataset_source": theirs.get("source", "")}

@@ -42,6 +42,12 @@ class CalibrationConfig:
     # count at the image's aspect ratio). Larger inputs gave closer detections on panda_1 but a
     # worse keypoint estimate (docs/pipeline.md, where it starts): 1 stays the default
     detect_input_scale: float = 1.0
+    # run the network at the input size times each of these and average the heatmaps before
+    # decoding (multi-scale test-time detection, `detect._run_network`); (1.0,): one size. Each
+    # scale costs a network pass of its pixel count. (1.0, 1.25, 1.5) detects closer (panda_1
+    # 10.6 -> 7.5 px median, held-out frames 6.51 -> 5.48 px) but calibrates no better
+    # (docs/detector.md): one size stays the default
+    detect_scales: tuple[float, ...] = (1.0,)
     # detect again on a crop around a robot that spans less than this share of the image
     # (`detect.ZoomConfig`; the network was trained on robots spanning about 35-90 % of it); 0:
     # one pass. On far-camera episodes it brought the detections from 9.8 to 3.6 px (docs/benchmarks.md)
@@ -295,7 +301,7 @@ def _detect_all(model: KeypointNet, episode: Episode, cfg: CalibrationConfig, ba
                     f"{intr.width}x{intr.height}; fix camera.json or the images"
                 )
             imgs.append(img)
-        d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom_config(cfg), track)
+        d = detect_zoomed(model, imgs, cfg.decoder, cfg.detect_input_scale, zoom_config(cfg), track, tuple(cfg.detect_scales))
         if part_classifier is not None:
             prob = part_classifier.predict(imgs)
             names = part_classifier.cfg.part_names
@@ -328,7 +334,7 @@ def _search_missing_robot(model: KeypointNet, episode: Episode, det: Detections,
     det.search_window = window
     for start in range(0, len(missing), cfg.batch_size):
         frames = [int(i) for i in missing[start : start + cfg.batch_size]]
-        detect_in_window(model, [read_image(episode.image_path(i)) for i in frames], det, frames, window, zoom.min_keypoints, zoom.min_confidence, cfg.decoder, cfg.detect_input_scale)
+        detect_in_window(model, [read_image(episode.image_path(i)) for i in frames], det, frames, window, zoom.min_keypoints, zoom.min_confidence, cfg.decoder, cfg.detect_input_scale, tuple(cfg.detect_scales))
 
 
 def _solve_pooled(kp3d, uv, conf, use, K, dist, thr_px) -> PnPResult:
@@ -596,6 +602,8 @@ def calibrate_and_detections(episode: Episode, robot: Robot, model: KeypointNet,
     cfg = resolve_config(cfg, model)
     if cfg.mode not in MODES:
         raise InputError(f"unknown mode '{cfg.mode}': use batch or single")
+    if not cfg.detect_scales or not all(0.25 <= float(s) <= 4.0 for s in cfg.detect_scales):
+        raise InputError(f"setting detect_scales must be a list of network input scales between 0.25 and 4, got {list(cfg.detect_scales)}")
     source, adapters = parse_source(cfg.visibility)
     classifier = None
     if source == "clip":

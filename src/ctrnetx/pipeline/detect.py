@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ctrnetx.codecs.heatmap import HeatmapCodec
 from ctrnetx.geometry.intrinsics import rescale_pixels
@@ -62,22 +63,47 @@ def prepare(images: list[np.ndarray], size: tuple[int, int]) -> torch.Tensor:
 
 
 @torch.no_grad()
-def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0) -> Detections:
+def detect(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0, scales: tuple[float, ...] = (1.0,)) -> Detections:
     """Detect keypoints on RGB images of one size `(H, W, 3)` uint8, at the network input size
-    of `network_input_size(..., input_scale)`."""
+    of `network_input_size(..., input_scale)`, or fused over that size times each of `scales`
+    (`_run_network`)."""
     h, w = images[0].shape[:2]
     size = network_input_size(model, w, h, input_scale)
-    det = _run_network(model, images, size, decoder)
+    det = _run_network(model, images, size, decoder, scales)
     det.uv = rescale_pixels(det.uv, w / size[0], h / size[1])
     det.windows = np.tile(np.array([0, 0, w, h]), (len(images), 1))
     return det
 
 
-def _run_network(model: KeypointNet, images: list[np.ndarray], size: tuple[int, int], decoder: str) -> Detections:
-    """The network on `images` resized to `size` (w, h); keypoints `uv` in those input pixels."""
-    out = inference_model(model)(prepare(images, size))
-    uv, conf = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px).decode(out.heatmaps, decoder)
-    return Detections(uv.numpy().astype(np.float64), conf.numpy(), torch.sigmoid(out.part_logits).numpy(), torch.sigmoid(out.mask_logits[:, 0]).numpy())
+def scaled_input_size(size: tuple[int, int], scale: float) -> tuple[int, int]:
+    """Network input size `(w, h)` `scale` times `size`, both sides multiples of 32."""
+    return max(32, int(round(size[0] * scale / 32)) * 32), max(32, int(round(size[1] * scale / 32)) * 32)
+
+
+def _run_network(model: KeypointNet, images: list[np.ndarray], size: tuple[int, int], decoder: str, scales: tuple[float, ...] = (1.0,)) -> Detections:
+    """The network on `images` resized to `size` (w, h); keypoints `uv` in those input pixels.
+
+    With `scales` other than `(1.0,)` the network runs on the images at each of `size` times a
+    scale (`scaled_input_size`) and its outputs are fused (multi-scale test-time detection): the
+    heatmaps, resampled to the finest of those grids, are averaged before decoding, so a keypoint
+    lands where the scales agree and its confidence falls where they do not; the part
+    probabilities are averaged, and the mask probabilities on the heatmap grid of `size`."""
+    if tuple(scales) == (1.0,):
+        out = inference_model(model)(prepare(images, size))
+        uv, conf = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px).decode(out.heatmaps, decoder)
+        return Detections(uv.numpy().astype(np.float64), conf.numpy(), torch.sigmoid(out.part_logits).numpy(), torch.sigmoid(out.mask_logits[:, 0]).numpy())
+    codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
+    sizes = [scaled_input_size(size, s) for s in scales]
+    outs = [inference_model(model)(prepare(images, sz)) for sz in sizes]
+    finest = max(range(len(sizes)), key=lambda i: sizes[i][0] * sizes[i][1])
+    grid = outs[finest].heatmaps.shape[-2:]
+    heatmaps = torch.stack([F.interpolate(o.heatmaps.float(), size=grid, mode="bilinear", align_corners=False) for o in outs]).mean(0)
+    uv, conf = codec.decode(heatmaps, decoder)
+    uv = rescale_pixels(uv.numpy().astype(np.float64), size[0] / sizes[finest][0], size[1] / sizes[finest][1])
+    gw, gh = codec.heatmap_size(*size)
+    mask = torch.stack([F.interpolate(torch.sigmoid(o.mask_logits.float()), size=(gh, gw), mode="bilinear", align_corners=False)[:, 0] for o in outs]).mean(0)
+    part = torch.stack([torch.sigmoid(o.part_logits.float()) for o in outs]).mean(0)
+    return Detections(uv, conf.numpy(), part.numpy(), mask.numpy())
 
 
 @dataclass
@@ -177,7 +203,7 @@ def frame_batches(n: int, batch_size: int, tracked: bool) -> list[range]:
 
 
 @torch.no_grad()
-def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0, zoom: ZoomConfig | None = None, track: RobotTrack | None = None) -> Detections:
+def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "dark", input_scale: float = 1.0, zoom: ZoomConfig | None = None, track: RobotTrack | None = None, scales: tuple[float, ...] = (1.0,)) -> Detections:
     """`detect`, then, for frames where the robot is small (`ZoomConfig`), a second pass on a crop
     around it whose keypoints, confidences, part probabilities and mask replace the first's.
 
@@ -185,9 +211,9 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
     detected on the crop that box gives (`zoom_window`), and that single pass is kept for the
     frames whose crop holds the robot (`ZoomConfig.min_keypoints` keypoints and
     `track_min_share` of the track's, its mask's box clear of the crop's edges and still small in
-    the image); the others get both passes as without a track. The track is updated from the last frame."""
+    the image); the others get both passes as without a track. The track is updated from the last frame. Every pass fuses `scales` (`detect`)."""
     if zoom is None:
-        first = detect(model, images, decoder, input_scale)
+        first = detect(model, images, decoder, input_scale, scales)
         first.zoomed = np.zeros(len(images), bool)
         return first
     h, w = images[0].shape[:2]
@@ -195,9 +221,9 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
     boxes: list[tuple[float, float, float, float] | None] = [None] * len(images)
     window = zoom_window(track.box, w, h, zoom) if track is not None and track.box is not None else None
     if window is None:
-        det = _two_passes(model, images, decoder, input_scale, zoom, size, boxes)
+        det = _two_passes(model, images, decoder, input_scale, zoom, size, boxes, scales)
     else:
-        crop = _detect_crops(model, images, [window] * len(images), size, decoder)
+        crop = _detect_crops(model, images, [window] * len(images), size, decoder, scales)
         need = max(zoom.min_keypoints, int(np.ceil(zoom.track_min_share * track.keypoints)))
         for j in range(len(images)):
             boxes[j] = _robot_in_crop(crop, j, window, w, h, zoom, need)
@@ -210,7 +236,7 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
                 _paste(det, i, crop, i, window, size, w, h)
         if rest:
             rest_boxes: list = [None] * len(rest)
-            again = _two_passes(model, [images[i] for i in rest], decoder, input_scale, zoom, size, rest_boxes)
+            again = _two_passes(model, [images[i] for i in rest], decoder, input_scale, zoom, size, rest_boxes, scales)
             for j, i in enumerate(rest):
                 _take(det, i, again, j)
                 boxes[i] = rest_boxes[j]
@@ -220,12 +246,12 @@ def detect_zoomed(model: KeypointNet, images: list[np.ndarray], decoder: str = "
     return det
 
 
-def _two_passes(model: KeypointNet, images: list[np.ndarray], decoder: str, input_scale: float, zoom: ZoomConfig, size: tuple[int, int], boxes: list) -> Detections:
+def _two_passes(model: KeypointNet, images: list[np.ndarray], decoder: str, input_scale: float, zoom: ZoomConfig, size: tuple[int, int], boxes: list, scales: tuple[float, ...] = (1.0,)) -> Detections:
     """The first pass on the full images, and the second on a crop for the frames with a small
     robot; `boxes[i]` (in place) is set to the robot's box in frame `i`'s crop result, mapped to
     the full image, for the frames the second pass was kept for."""
     h, w = images[0].shape[:2]
-    first = detect(model, images, decoder, input_scale)
+    first = detect(model, images, decoder, input_scale, scales)
     first.zoomed = np.zeros(len(images), bool)
     missing = robot_missing(first, zoom)
     todo = []
@@ -238,7 +264,7 @@ def _two_passes(model: KeypointNet, images: list[np.ndarray], decoder: str, inpu
             todo.append((i, win))
     if not todo:
         return first
-    second = _detect_crops(model, [images[i] for i, _ in todo], [win for _, win in todo], size, decoder)
+    second = _detect_crops(model, [images[i] for i, _ in todo], [win for _, win in todo], size, decoder, scales)
     det = _copy(first)
     for j, (i, win) in enumerate(todo):
         if (second.confidence[j] >= zoom.min_confidence).sum() >= zoom.min_keypoints:
@@ -289,14 +315,14 @@ def _copy(det: Detections) -> Detections:
                       det.search_window, None if det.windows is None else det.windows.copy())
 
 
-def _detect_crops(model: KeypointNet, images: list[np.ndarray], windows: list[tuple[int, int, int, int]], size: tuple[int, int], decoder: str) -> Detections:
+def _detect_crops(model: KeypointNet, images: list[np.ndarray], windows: list[tuple[int, int, int, int]], size: tuple[int, int], decoder: str, scales: tuple[float, ...] = (1.0,)) -> Detections:
     """The network on crop `windows[j]` `(x0, y0, w, h)` of `images[j]`, each resized to `size`
-    (w, h); keypoints in input pixels of the resized crop."""
+    (w, h), fused over `scales` (`_run_network`); keypoints in input pixels of the resized crop."""
     crops = []
     for im, (x0, y0, cw, ch) in zip(images, windows):
         interp = cv2.INTER_AREA if cw > size[0] else cv2.INTER_LINEAR
         crops.append(cv2.resize(im[y0 : y0 + ch, x0 : x0 + cw], size, interpolation=interp))
-    return _run_network(model, crops, size, decoder)
+    return _run_network(model, crops, size, decoder, scales)
 
 
 def _paste(det: Detections, i: int, crop: Detections, j: int, window: tuple[int, int, int, int], size: tuple[int, int], w: int, h: int) -> None:
@@ -385,13 +411,13 @@ def robot_missing(det: Detections, zoom: ZoomConfig) -> np.ndarray:
     return (det.confidence >= zoom.min_confidence).sum(1) < zoom.min_keypoints
 
 
-def detect_in_window(model: KeypointNet, images: list[np.ndarray], det: Detections, frames: list[int], window: tuple[int, int, int, int], min_keypoints: int, min_confidence: float, decoder: str = "dark", input_scale: float = 1.0) -> int:
+def detect_in_window(model: KeypointNet, images: list[np.ndarray], det: Detections, frames: list[int], window: tuple[int, int, int, int], min_keypoints: int, min_confidence: float, decoder: str = "dark", input_scale: float = 1.0, scales: tuple[float, ...] = (1.0,)) -> int:
     """Detect `images` (the frames `frames` of `det`) again on `window` and keep, in `det` (in
     place), each result with at least `min_keypoints` keypoints at `min_confidence`. Returns how
-    many were kept."""
+    many were kept. The crops are detected fused over `scales` (`_run_network`)."""
     h, w = images[0].shape[:2]
     size = network_input_size(model, w, h, input_scale)
-    crop = _detect_crops(model, images, [window] * len(images), size, decoder)
+    crop = _detect_crops(model, images, [window] * len(images), size, decoder, scales)
     if det.zoomed is None:
         det.zoomed = np.zeros(len(det.uv), bool)
     kept = 0
