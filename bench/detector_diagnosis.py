@@ -1,7 +1,7 @@
 """Where the keypoint detector's error comes from: fit (training against held-out frames), gross
 against fine errors, per part and keypoint, against the robot's size in the image, against what
 covers the point, the labels themselves, the heatmap codec's own floor, and on a real episode
-with a reference pose, bias against spread.
+with a reference pose, bias against spread and the error against the robot's height in the frame.
 
     python bench/detector_diagnosis.py --heldout D [--heldout D ...] [--train D ...] [--episode EP --cache C] [--model M] [--frames 300]
 
@@ -41,6 +41,9 @@ from ctrnetx.pipeline.detect import detect, network_input_size  # noqa: E402
 from ctrnetx.robot.spec import load_robot  # noqa: E402
 
 GROSS_PX = 20.0
+# frame groups by the robot's height as a share of the image height (the held-out frames'
+# 80-240 px bins of a 240 px image; training views span about 35-90 % of the image)
+HEIGHT_SHARE_BINS = ((0.0, 0.33), (0.33, 0.5), (0.5, 0.67), (0.67, 0.83), (0.83, 1.0), (1.0, 1e3))
 WINDOW_PX = 4  # half-size of the window whose pixels say what covers a point (9 x 9 px)
 BATCH = 16
 
@@ -242,7 +245,7 @@ def main() -> None:
         print(HEAD.format("episode", " bias / spread px | keypoints with bias > 4 px |", "---|---|"))
         cfg = CalibrationConfig(detect_scales=scales)
         per_kp_rows = []
-        by_conf = {}
+        by_conf, by_size = {}, {}
         for path in [p for d in args.episode for p in find_episodes(d)]:
             robot = load_robot(robot_ref_of(path))
             ep = load_episode(path, robot.joint_names)
@@ -263,9 +266,16 @@ def main() -> None:
                     per_kp_rows.append((episode_name(path), kname, kps.parts[k], int(m.sum()), float(np.median(err[m, k])), bk, sk))
             print(row(episode_name(path), summary(err[ok]), f" {b:.2f} / {s:.2f} | {n_bias} |"))
             by_conf[episode_name(path)] = (err, det.confidence, inside)
+            by_size[episode_name(path)] = (err, ok, (ref[..., 1].max(1) - ref[..., 1].min(1)) / ep.intrinsics.height)
         for name, (err, conf, inside) in by_conf.items():
             print(f"\n{name}, by the detection's confidence (reference projection in the frame):\n")
             print_by_confidence("detections", err, conf, {"in frame": inside})
+        for name, (err, ok, height) in by_size.items():
+            print(f"\n{name}, by the robot's height in the image (the box of its keypoints' reference projections, share of the image height; confident detections in the frame):\n")
+            print(HEAD.format("robot height", " frames |", "---|"))
+            for lo, hi in HEIGHT_SHARE_BINS:
+                fm = (height >= lo) & (height < hi)
+                print(row(f"{lo:.2f}-{hi:.2f}" if hi < 100 else f"over {lo:.2f} (cut by the frame)", summary(err[ok & fm[:, None]]), f" {int(fm.sum())} |"))
         print("\n| episode | keypoint | part | detections | median px | bias px | spread px |\n|---|---|---|---|---|---|---|")
         for e, kname, part, n, med, bn, sk in per_kp_rows:
             print(f"| {e} | {kname} | {part} | {n} | {med:.1f} | {bn:.1f} | {sk:.1f} |")
