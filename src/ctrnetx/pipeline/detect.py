@@ -88,11 +88,11 @@ def _run_network(model: KeypointNet, images: list[np.ndarray], size: tuple[int, 
     heatmaps, resampled to the finest of those grids, are averaged before decoding, so a keypoint
     lands where the scales agree and its confidence falls where they do not; the part
     probabilities are averaged, and the mask probabilities on the heatmap grid of `size`."""
+    codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     if tuple(scales) == (1.0,):
         out = inference_model(model)(prepare(images, size))
-        uv, conf = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px).decode(out.heatmaps, decoder)
+        uv, conf = codec.decode(out.heatmaps, decoder)
         return Detections(uv.numpy().astype(np.float64), conf.numpy(), torch.sigmoid(out.part_logits).numpy(), torch.sigmoid(out.mask_logits[:, 0]).numpy())
-    codec = HeatmapCodec(model.cfg.stride, model.cfg.sigma_px)
     sizes = [scaled_input_size(size, s) for s in scales]
     outs = [inference_model(model)(prepare(images, sz)) for sz in sizes]
     finest = max(range(len(sizes)), key=lambda i: sizes[i][0] * sizes[i][1])
