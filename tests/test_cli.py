@@ -253,8 +253,9 @@ def test_single_mode_prints_and_writes_a_verdict_per_frame(good_episode, tmp_pat
     track = res["frame_outline"].get("track")
     assert (track is not None) == res["settings"]["outline_frame_track"]
     if track:
-        assert f"{track['won']} of {track['frames']} frames took the fit from the pose of the frame before" in r.stdout
-        assert track["without_pnp_pose"] == chosen.get("tracked outline", 0)
+        assert f"{len(track['won_frames'])} of {len(posed)} frame poses are the fit from the pose of the frame" in r.stdout
+        assert len(track["won_from"]) == len(track["won_frames"]) and all(abs(a - b) >= 1 for a, b in zip(track["won_frames"], track["won_from"]))
+        assert {i for i, fr in enumerate(res["frames"]) if fr.get("keypoints_from") == "tracked outline"} <= set(track["won_frames"])
 
 
 def test_calibrate_on_a_dataset_root_says_it_holds_episodes(good_episode, tmp_path):

@@ -231,6 +231,35 @@ def test_frames_in_time_order_are_also_fitted_from_the_frame_befores_pose(episod
         assert episode_errors(tracked[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02, i
 
 
+def test_the_pass_back_carries_a_late_good_pose_to_the_frames_before_it(episode_dir, panda):
+    """The mirror image: only the last frame's candidate is close to the truth, the one before it
+    is 25 % too far, the earlier frames have none. Forward alone, the far frame stays far off
+    and the frames before the first candidate get no pose; with the pass back every frame gets
+    the last frame's pose carried back, near the truth, each from the frame after it."""
+    from ctrnetx.pipeline.outline import align_frames
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    n = len(ep)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T_far = T_true.copy()
+    T_far[:3, 3] *= 1.25
+    none = np.zeros(1, bool)
+    candidates = [[] for _ in range(n - 2)] + [[("far", T_far, none)], [("near", _moved(T_true, 1.0, 0.01), none)]]
+    args = (np.zeros((n, 1, 3)), np.zeros((n, 1, 2)))
+    base = OutlineConfig(frame_keypoint_weight=0.0, frame_track=True)
+    _, forward, record, _ = align_frames(ep, panda, candidates, *args, base)
+    assert "backward" not in record["track"] and forward[: n - 2] == [None] * (n - 2)
+    assert episode_errors(forward[n - 2], T_true, panda, ep.joints[n - 2:n - 1])["add_m"] > 0.05
+    chosen, both, record, shares = align_frames(ep, panda, candidates, *args, replace(base, frame_track_backward=True))
+    assert chosen == [None] * (n - 2) + [0, 0]
+    assert record["track"]["backward"]["won"] == n - 1 and record["track"]["backward"]["without_pnp_pose"] == n - 2
+    assert record["track"]["won_frames"] == list(range(n - 1)) and record["track"]["won_from"] == list(range(1, n))
+    assert record["frames_with_pose"] == n and record["chosen"] == {"far": 1, "near": 1, "tracked outline": n - 2}
+    assert all(s >= base.frame_track_alone_edge_share for s in shares[: n - 2])
+    for i in range(n):
+        assert episode_errors(both[i], T_true, panda, ep.joints[i:i + 1])["add_m"] < 0.02, i
+
+
 def test_a_robot_standing_still_is_not_fitted_again_from_the_frame_befores_pose(episode_dir, panda):
     """Three identical frames with the same candidate: each frame's own fit ends where the frame
     before's did, so the tracked fit (which would start there) is skipped and counted; with the

@@ -169,7 +169,8 @@ def test_frame_verdict_names_each_cue_below_its_threshold():
 def test_a_tracked_frame_after_a_usable_one_is_not_doubtful_for_its_keypoints_confidence():
     """A pose fitted from the usable frame before's pose, whose outline lies on edges, is usable
     despite keypoints of low confidence (or none); its outline, the consensus, or a doubtful
-    frame before still make it doubtful. In an episode the chain runs in time order."""
+    frame before still make it doubtful. In an episode the chain runs along the track's
+    sources, the frame before or (on the pass back) after, and starts at a frame usable on its own."""
     from ctrnetx.pipeline.calibrate import _chained_frame_verdicts
 
     cfg = CalibrationConfig()
@@ -186,10 +187,17 @@ def test_a_tracked_frame_after_a_usable_one_is_not_doubtful_for_its_keypoints_co
     poses = [T, T, T, None, T, T, T]
     conf = [0.6, 0.1, 0.1, 0.0, 0.1, 0.6, 0.1]
     shares = [0.97, 0.97, 0.97, None, 0.97, 0.3, 0.97]
-    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {1, 2, 4, 6}, cfg)]
+    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {1: 0, 2: 1, 4: 2, 6: 5}, cfg)]
     assert labels == ["usable", "usable", "usable", None, "usable", "doubtful", "doubtful"]
-    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {2, 4, 6}, cfg)]
+    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {2: 1, 4: 2, 6: 5}, cfg)]
     assert labels == ["usable", "doubtful", "doubtful", None, "doubtful", "doubtful", "doubtful"]
+    # the pass back: 2 and 1 carried from 4's side, 4 from 5 (now on its edges); 6 from 5 as well
+    shares[5] = 0.97
+    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {1: 2, 2: 4, 4: 5, 6: 5}, cfg)]
+    assert labels == ["usable"] * 3 + [None] + ["usable"] * 3
+    # two weak frames carried from each other hold each other up no more than either alone
+    labels = [v and v["label"] for v in _chained_frame_verdicts(poses, conf, shares, [None] * 7, {1: 2, 2: 1}, cfg)]
+    assert labels[1:3] == ["doubtful", "doubtful"]
 
 
 def test_a_frame_whose_pose_disagrees_with_the_others_is_doubtful(episode_dir, panda):

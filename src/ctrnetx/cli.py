@@ -104,7 +104,7 @@ def calibrate_cmd(
     outline_starts: bool = typer.Option(True, help="batch: try copies of the keypoint estimate scaled in depth and turned across the view as starts for the outline alignment (about 8-20 s of it)."),
     zoom: bool = typer.Option(True, help="Detect again on a crop around a robot that spans less than 40 % of the image (a far camera), so that the network sees it at the size it was trained on; where the first pass finds no robot in most frames, search for it on tiles first."),
     tool_part_check: bool = typer.Option(True, help="single, with the outline: also solve each frame without the keypoints of the part the tool is mounted on (a foreign tool) and keep whichever pose puts more of its outline on image edges."),
-    track: Optional[bool] = typer.Option(None, "--track/--no-track", help="single, with the outline: frames in time order; also fit each frame from the pose of the frame before it (it wins where it fits the frame's outline better, or still fits it where the frame's own pose jumps away), and give frames without a PnP pose that pose where it fits their outline. --no-track: every frame on its own (as the paper's single-frame numbers). Default: CalibrationConfig.outline_frame_track."),
+    track: Optional[bool] = typer.Option(None, "--track/--no-track", help="single, with the outline: frames in time order; also fit each frame from the pose of the frame before it, then on a pass back from that of the frame after it (it wins where it fits the frame's outline better, or still fits it where the frame's own pose jumps away), and give frames without a PnP pose that pose where it fits their outline. --no-track: every frame on its own (as the paper's single-frame numbers). Default: CalibrationConfig.outline_frame_track."),
     adapt: bool = typer.Option(False, help="First self-train the keypoint model on this episode's own frames (pseudo-labels under the outline pose, where the detections agree with it or the rendered robot shows a keypoint, and the rendered robot's silhouette as mask target; synthetic frames mixed in; about 20 min for 300 frames on 2 cores, resumable in OUT/adapt), then calibrate with it. Pays off most in single mode."),
     adapt_steps: int = typer.Option(300, min=1, help="--adapt: optimiser steps in each of its 5 rounds."),
     settings: Optional[Path] = typer.Option(None, help="YAML/JSON file of further calibration settings (fields of ctrnetx.pipeline.calibrate.CalibrationConfig), e.g. {frame_doubtful_consensus_m: 0} for a camera that moves in single mode; calibration.json records them under settings."),
@@ -292,12 +292,15 @@ def _print_calibration(res: dict) -> None:
             typer.echo("outline: " + ", ".join(f"{n} frame poses rest on the keypoints {k}" for k, n in others.items()) + " (their outline lay better on edges than with all keypoints)")
         if "track" in o:
             t = o["track"]
-            typer.echo(f"outline: {t['won']} of {t['frames']} frames took the fit from the pose of the frame before, {t['without_pnp_pose']} of them without a PnP pose of their own "
-                       "(frames in time order; --no-track: each frame on its own)")
+            back = t.get("backward")
+            back_wins = sum(src > i for i, src in zip(t["won_frames"], t.get("won_from", ())))
+            ways = f" ({len(t['won_frames']) - back_wins} from the frame before, {back_wins} from the frame after on the way back)" if back else ""
+            typer.echo(f"outline: {len(t['won_frames'])} of {o['frames_with_pose']} frame poses are the fit from the pose of the frame {'before or after' if back else 'before'}{ways}, "
+                       f"{o.get('chosen', {}).get(TRACKED_LABEL, 0)} of them without a PnP pose of their own (frames in time order; --no-track: each frame on its own)")
     if "frame_verdicts" in res:
         v = res["frame_verdicts"]
         cues = "mean keypoint confidence and outline on edges" if v["edge_share_measured"] else "mean keypoint confidence (outline off)"
-        carried = f", {v['carried_from_frame_before']} of the usable ones on the usable frame before's pose and their own outline" if v.get("carried_from_frame_before") else ""
+        carried = f", {v['carried_from_frame_before']} of the usable ones on a usable neighbour's pose and their own outline" if v.get("carried_from_frame_before") else ""
         typer.echo(f"frames: {v['usable']} usable, {v['doubtful']} doubtful ({cues}{carried}; per frame in calibration.json); the episode pose is the mean of the {res['combined_from']}")
     if "refine" in res:
         r = res["refine"]

@@ -147,6 +147,12 @@ class CalibrationConfig:
     # ... and not fitted from the frame before's pose where that pose already puts the frame's
     # keypoints within this many px of the frame's own fit (a robot standing still; 0: never skipped)
     outline_frame_track_skip_within_px: float = 0.5
+    # ... and after the pass forward in time a pass back, each frame also fitted from the pose of
+    # the frame after it under the same rules (`OutlineConfig.frame_track_backward`). Model v18:
+    # panda_1 85.7 -> 85.9, 16 held-out synthetic episodes 64.05 -> 64.22, 16 tuning 69.96 ->
+    # 70.01; held-out syn_ep/4, where the forward track caught on late, with model v22 43.5 ->
+    # 81.5 (docs/pipeline.md, the pass back)
+    outline_frame_track_backward: bool = True
     refine_steps: int = 100  # its optimiser steps
     # Where the detector places surface keypoints: 1 = on the mesh, < 1 = pulled towards the link's
     # centroid (`Robot.keypoints`). None: the model's measured value (MODEL.geometry.json), else 1.
@@ -523,8 +529,8 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     few frames with a pose). There is no "good": among the frames that pass, no cue separates the
     precise from the rest (`bench/frame_verdicts.py`). A NaN confidence: the pose rests on no
     keypoints (the frame before's pose fitted to this frame's outline, `TRACKED_LABEL`).
-    `tracked_from_usable`: the pose is the fit from the pose of the frame before, which is
-    usable; with at least `cfg.frame_tracked_usable_edge_share` of the outline on edges the
+    `tracked_from_usable`: the pose is the fit from the pose of the frame before (or, on the
+    pass back, after), which is usable; with at least `cfg.frame_tracked_usable_edge_share` of the outline on edges the
     keypoints' confidence is then not held against it (`carried_from_frame_before` in the record)."""
     reasons = []
     # the frame before's keypoints and this frame's outline hold a carried pose: its own keypoints' confidence is not read
@@ -532,7 +538,7 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     if carried:
         pass
     elif not np.isfinite(confidence):
-        reasons.append("it rests on no keypoints (no PnP pose: the frame before's pose fitted to this frame's outline)")
+        reasons.append("it rests on no keypoints (no PnP pose: a neighbouring frame's pose fitted to this frame's outline)")
     elif confidence < cfg.frame_doubtful_confidence:
         reasons.append(f"the keypoints it rests on have a mean confidence of {confidence:.2f} (doubtful below {cfg.frame_doubtful_confidence:g})")
     if edge_share is not None and edge_share < cfg.frame_doubtful_edge_share:
@@ -549,20 +555,28 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     return record
 
 
-def _chained_frame_verdicts(T_frames: list, conf: list[float], shares: list, consensus: list, tracked: set[int], cfg: CalibrationConfig) -> list[dict | None]:
-    """`frame_verdict` of every frame with a pose, in time order: a frame in `tracked` (its pose
-    is the fit from the pose of the last frame before it with one) is `tracked_from_usable` where
-    that frame's verdict is usable."""
-    verdicts: list[dict | None] = []
-    last_usable = False
-    for i, T in enumerate(T_frames):
-        if T is None:
-            verdicts.append(None)
-            continue
-        v = frame_verdict(conf[i], shares[i], cfg, consensus[i], tracked_from_usable=i in tracked and last_usable)
-        verdicts.append(v)
-        last_usable = v["label"] == "usable"
-    return verdicts
+def _chained_frame_verdicts(T_frames: list, conf: list[float], shares: list, consensus: list, sources: dict[int, int], cfg: CalibrationConfig) -> list[dict | None]:
+    """`frame_verdict` of every frame with a pose; a frame in `sources` (its pose is the track's
+    fit from the pose of frame `sources[i]`, the one before or after it) is `tracked_from_usable`
+    where that frame's verdict is usable. Carrying only turns doubtful frames usable, so the
+    verdicts are found by repeating until none changes: a frame is usable through the track only
+    along a chain that starts at a frame usable on its own (on a forward-only track, the verdicts
+    in time order)."""
+    carried_ok = {i: False for i in sources}
+    while True:
+        verdicts = [None if T is None else frame_verdict(conf[i], shares[i], cfg, consensus[i], tracked_from_usable=carried_ok.get(i, False)) for i, T in enumerate(T_frames)]
+        changed = False
+        for i, near in sources.items():
+            ok = verdicts[near] is not None and verdicts[near]["label"] == "usable"
+            if ok and not carried_ok[i]:
+                carried_ok[i] = changed = True
+        if not changed:
+            return verdicts
+
+
+def _track_sources(track: dict) -> dict[int, int]:
+    """Frame -> the frame its tracked pose started from, from `align_frames`' track record (empty without the track)."""
+    return dict(zip(track.get("won_frames", ()), track.get("won_from", ())))
 
 
 MIN_CONSENSUS_FRAMES = 3  # frame poses needed before a frame is compared with the others
@@ -701,7 +715,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         for i, j in enumerate(chosen):
             if j is not None:
                 frame_sources[i], _, used[i] = candidates[i][j]
-            elif T_frames[i] is not None:  # no PnP pose: the frame before's pose fitted to this frame's outline
+            elif T_frames[i] is not None:  # no PnP pose: a neighbouring frame's pose fitted to this frame's outline
                 from ctrnetx.pipeline.outline import TRACKED_LABEL
 
                 frame_sources[i], reasons[i] = TRACKED_LABEL, None
@@ -709,7 +723,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
         # the frames the model's own cues trust set the consensus the third cue compares with
         trusted = [T is not None and frame_verdict(conf[i], shares[i], cfg)["label"] == "usable" for i, T in enumerate(T_frames)]
         consensus = consensus_distances(T_frames, kp3d, trusted)
-        frame_verdicts = _chained_frame_verdicts(T_frames, conf, shares, consensus, set(summary.get("frame_outline", {}).get("track", {}).get("won_frames", ())), cfg)
+        frame_verdicts = _chained_frame_verdicts(T_frames, conf, shares, consensus, _track_sources(summary.get("frame_outline", {}).get("track", {})), cfg)
         labels = [v["label"] for v in frame_verdicts if v is not None]
         summary["frame_verdicts"] = {"usable": labels.count("usable"), "doubtful": labels.count("doubtful"), "edge_share_measured": bool(cfg.outline), "consensus_measured": any(c is not None for c in consensus),
                                      "carried_from_frame_before": sum(bool(v and v.get("carried_from_frame_before")) for v in frame_verdicts)}
@@ -810,7 +824,8 @@ def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
                          frame_wide_starts_below=cfg.outline_frame_wide_starts_below, frame_wide_starts_min_gain=cfg.outline_frame_wide_starts_min_gain,
                          frame_track=cfg.outline_frame_track, frame_track_min_gain=cfg.outline_frame_track_min_gain,
                          frame_track_hold_share=cfg.outline_frame_track_hold_share, frame_track_jump_m=cfg.outline_frame_track_jump_m,
-                         frame_track_alone_edge_share=cfg.outline_frame_track_alone_edge_share, frame_track_skip_within_px=cfg.outline_frame_track_skip_within_px)
+                         frame_track_alone_edge_share=cfg.outline_frame_track_alone_edge_share, frame_track_skip_within_px=cfg.outline_frame_track_skip_within_px,
+                         frame_track_backward=cfg.outline_frame_track_backward)
 
 
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:

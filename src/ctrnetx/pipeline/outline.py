@@ -194,6 +194,11 @@ class OutlineConfig:
     # frame within this many px (times the pixel scale) of where the frame's own best fit puts it:
     # that fit would start where the frame's own fit ended (a robot standing still). 0: never skipped.
     frame_track_skip_within_px: float = 0.5
+    # ... and, after the pass forward in time, a pass back: each frame is also fitted from the pose
+    # now returned for the frame after it, under the same rules, so that where the track catches
+    # on it carries that pose to the frames before as well as after (a forward pass alone leaves
+    # the frames before that point with their own fits)
+    frame_track_backward: bool = False
     # A configuration is rendered again only when the pose has moved its last outline by more
     # than this (px, the largest displacement of the outline points; 0.5 chosen against 0 and 1 on
     # panda_1 and the tuning and held-out synthetic episodes, docs/pipeline.md): for smaller moves the same
@@ -747,7 +752,7 @@ def _same_start(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray, K: np.ndar
     return within_px > 0 and _largest_shift_px(T_a, T_b, K, points) <= within_px
 
 
-TRACKED_LABEL = "tracked outline"  # `align_frames`: a frame without candidates posed from the frame before's pose, on its outline alone
+TRACKED_LABEL = "tracked outline"  # `align_frames`: a frame without candidates posed from a neighbouring frame's pose, on its outline alone
 
 
 def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str, np.ndarray, np.ndarray]]], points: np.ndarray, uv: np.ndarray, cfg: OutlineConfig | None = None, progress: bool = False) -> tuple[list[int | None], list[np.ndarray | None], dict, list[float | None]]:
@@ -762,7 +767,9 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     the frame before it (see `OutlineConfig.frame_track`; not where that pose lies within
     `cfg.frame_track_skip_within_px` of the frame's own fit), and a frame without candidates after
     the first with one gets that fit, on its outline alone, where at least
-    `cfg.frame_track_alone_edge_share` of it lies on edges (its chosen index stays None).
+    `cfg.frame_track_alone_edge_share` of it lies on edges (its chosen index stays None). With
+    `cfg.frame_track_backward` a second pass, in reverse time order, fits each frame from the pose
+    returned for the frame after it under the same rules.
 
     `candidates[i]`: frame i's candidates `(label, T (4, 4), used (K,))`, a pose and the keypoints
     its PnP used; empty where PnP gave none. `points (T, K, 3)` keypoints in the base frame (m),
@@ -774,8 +781,9 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     renders, seconds; `chosen` counts the frames posed without candidates as `TRACKED_LABEL`;
     `wide_starts`: the frames fitted from the moved starts and those a moved start won, when on;
     `track`: the frames fitted from the frame before's pose, those it won, of those the frames
-    without candidates, the frames not fitted from it since it lay at their own fit, and the
-    indices of the frames it won, when on) and each frame's share of the outline on edges within the final
+    without candidates, the frames not fitted from it since it lay at their own fit, the
+    indices of the frames whose returned pose is a tracked fit (`won_frames`) and the frame each
+    started from (`won_from`), and the same counts for the pass back under `backward`, when on) and each frame's share of the outline on edges within the final
     search radius at its returned pose (what the frame's verdict reads)."""
     from tqdm import tqdm
 
@@ -795,88 +803,109 @@ def align_frames(episode: Episode, robot: Robot, candidates: list[list[tuple[str
     size = None if intr is episode.intrinsics else (intr.width, intr.height)  # images as they are, or downscaled
     if size is not None:
         uv = rescale_pixels(uv, intr.width / episode.intrinsics.width, intr.height / episode.intrinsics.height)
-    records = []
-    wins: dict[str, int] = {}
-    fits = 0
-    widened, moved_wins = 0, 0  # frames fitted from the wider starts too; frames where one of them won
-    won_frames: list[int] = []  # the frames whose returned pose is the fit from the frame before's pose
-    tracked, track_wins, outline_only, track_skipped = 0, 0, 0, 0  # frames fitted from the frame before's pose; where it won; of those, frames without a PnP pose; frames where it would start at the frame's own fit
-    previous: np.ndarray | None = None  # the pose returned for the last frame with one
-    shares: list[float | None] = [None] * n
+    records: dict[int, dict] = {}  # per frame with a pose, the record of its returned fit
+    best: list[tuple | None] = [None] * n  # per frame with a pose: (judged share or None without candidates, candidate index or None, T, record, edge share)
+    sources: dict[int, int] = {}  # frame -> the frame whose pose its returned fit started from (the track's wins)
+    counts = {"fits": 0, "widened": 0, "moved_wins": 0}
+    forward = {"frames": 0, "won": 0, "without_pnp_pose": 0, "skipped_at_own_fit": 0}
+    backward = {"frames": 0, "won": 0, "without_pnp_pose": 0, "skipped_at_own_fit": 0}
     aligner = OutlineAligner(robot, cfg)
+
+    def fit(T0: np.ndarray, i: int, image: np.ndarray, used: np.ndarray | None) -> tuple[np.ndarray, dict]:
+        counts["fits"] += 1
+        pts, obs = (points[i][:0], uv[i][:0]) if used is None else (points[i][used], uv[i][used])
+        return aligner.align_frame(T0, episode.joints[i], image, intr, pts, obs)
+
+    def track_from(T_near: np.ndarray, near: int, i: int, image: np.ndarray, stats: dict) -> None:
+        """Fit frame i from the pose of frame `near` (the one before it, or after it on the way
+        back) and keep that fit where the track's rules say it wins over frame i's pose so far."""
+        current = best[i]
+        if current is None or current[1] is None:  # no PnP pose: the outline alone
+            T, rec = fit(T_near, i, image, None)
+            stats["frames"] += 1
+            share = _returned_share(rec, "edge")
+            if share >= cfg.frame_track_alone_edge_share and (current is None or share >= current[4] + cfg.frame_track_min_gain):
+                best[i], records[i], sources[i] = (None, None, T, rec, share), rec, near
+                stats["won"] += 1
+                stats["without_pnp_pose"] += 1
+            return
+        judged0, j, T0, _, _ = current
+        if _same_start(T_near, T0, points[i], intr.K, cfg.frame_track_skip_within_px * aligner.pixel_scale(intr)):
+            stats["skipped_at_own_fit"] += 1  # the fit would start where the frame's own fit ended
+            return
+        T, rec = fit(T_near, i, image, candidates[i][j][2])
+        stats["frames"] += 1
+        judged = _returned_share(rec, "judged")
+        centre = robot_centre(robot, episode.joints[i][None])
+        jump = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - T0[:3, :3] @ centre - T0[:3, 3]))
+        if judged >= judged0 + cfg.frame_track_min_gain or (judged >= cfg.frame_track_hold_share and jump > cfg.frame_track_jump_m):
+            best[i], records[i], sources[i] = (judged, j, T, rec, _returned_share(rec, "edge")), rec, near
+            stats["won"] += 1
+
     try:
+        previous: int | None = None  # the last frame with a pose
         for i in tqdm(todo, desc="outline", unit="frame", disable=None if progress else True):
             image = episode_frames(episode, [i], size)[0]
-            best = None
             if not candidates[i]:  # only with the track: no PnP pose, the frame before's pose on this outline
-                T, rec = aligner.align_frame(previous, episode.joints[i], image, intr, points[i][:0], uv[i][:0])
-                fits += 1
-                tracked += 1
-                share = _returned_share(rec, "edge")
-                if share >= cfg.frame_track_alone_edge_share:
-                    out[i] = previous = T
-                    shares[i] = share
-                    track_wins += 1
-                    outline_only += 1
-                    won_frames.append(i)
-                    wins[TRACKED_LABEL] = wins.get(TRACKED_LABEL, 0) + 1
-                    records.append(rec)
+                track_from(best[previous][2], previous, i, image, forward)
+                previous = i if best[i] is not None else previous
                 continue
+            own = None
             for j, (label, T0, used) in enumerate(candidates[i]):
-                T, rec = aligner.align_frame(T0, episode.joints[i], image, intr, points[i][used], uv[i][used])
-                fits += 1
+                T, rec = fit(T0, i, image, used)
                 judged = _returned_share(rec, "judged")
-                share = _returned_share(rec, "edge")
-                if best is None or judged > best[0]:
-                    best = (judged, j, T, rec, share)
+                if own is None or judged > own[0]:
+                    own = (judged, j, T, rec, _returned_share(rec, "edge"))
                 if judged >= 1.0:
                     break  # no later candidate can have more of its outline on edges (ties keep the first)
-            moved = False
-            if best[0] < cfg.frame_wide_starts_below:
-                needed = best[0] + cfg.frame_wide_starts_min_gain
+            if own[0] < cfg.frame_wide_starts_below:
+                moved = False
+                needed = own[0] + cfg.frame_wide_starts_min_gain
                 centre = robot_centre(robot, episode.joints[i][None])
                 for j, (label, T0, used) in enumerate(candidates[i]):
                     for _, T_start in start_poses(T0, centre, cfg.start_depth_scales, cfg.start_rotations_deg)[1:]:
-                        T, rec = aligner.align_frame(T_start, episode.joints[i], image, intr, points[i][used], uv[i][used])
-                        fits += 1
+                        T, rec = fit(T_start, i, image, used)
                         judged = _returned_share(rec, "judged")
-                        if judged >= needed and judged > best[0]:
-                            share = _returned_share(rec, "edge")
-                            best = (judged, j, T, rec, share)
+                        if judged >= needed and judged > own[0]:
+                            own = (judged, j, T, rec, _returned_share(rec, "edge"))
                             moved = True
-                widened += 1
-                moved_wins += int(moved)
-            if cfg.frame_track and previous is not None and _same_start(previous, best[2], points[i], intr.K, cfg.frame_track_skip_within_px * aligner.pixel_scale(intr)):
-                track_skipped += 1  # the fit would start where the frame's own fit ended
-            elif cfg.frame_track and previous is not None:
-                j = best[1]
-                used = candidates[i][j][2]
-                T, rec = aligner.align_frame(previous, episode.joints[i], image, intr, points[i][used], uv[i][used])
-                fits += 1
-                judged = _returned_share(rec, "judged")
-                tracked += 1
-                centre = robot_centre(robot, episode.joints[i][None])
-                jump = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - best[2][:3, :3] @ centre - best[2][:3, 3]))
-                if judged >= best[0] + cfg.frame_track_min_gain or (judged >= cfg.frame_track_hold_share and jump > cfg.frame_track_jump_m):
-                    share = _returned_share(rec, "edge")
-                    best = (judged, j, T, rec, share)
-                    track_wins += 1
-                    won_frames.append(i)
-            _, chosen[i], out[i], rec, shares[i] = best
-            previous = out[i]
-            label = candidates[i][chosen[i]][0]
-            wins[label] = wins.get(label, 0) + 1
-            records.append(rec)
+                counts["widened"] += 1
+                counts["moved_wins"] += int(moved)
+            best[i], records[i] = own, own[3]
+            if cfg.frame_track and previous is not None:
+                track_from(best[previous][2], previous, i, image, forward)
+            previous = i
+        if cfg.frame_track and cfg.frame_track_backward:
+            # the way back: each frame also fitted from the pose now returned for the frame after
+            # it, so that a frame where the track catches on carries its pose to the frames before
+            # it as well as to those after it
+            following: int | None = None
+            for i in tqdm(range(n - 1, -1, -1), desc="outline, back", unit="frame", disable=None if progress else True):
+                if following is not None:
+                    image = episode_frames(episode, [i], size)[0]
+                    track_from(best[following][2], following, i, image, backward)
+                if best[i] is not None:
+                    following = i
     finally:
         aligner.close()
-    kept = [r for r in records if r["kept"]]
-    summary = {"frames_with_pose": sum(T is not None for T in out), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "judge_within_px": cfg.frame_judge_within_px, "chosen": wins, "candidates_fitted": fits, "renders": aligner.renders}
+    wins: dict[str, int] = {}
+    shares: list[float | None] = [None] * n
+    for i, b in enumerate(best):
+        if b is None:
+            continue
+        _, chosen[i], out[i], _, shares[i] = b
+        label = TRACKED_LABEL if chosen[i] is None else candidates[i][chosen[i]][0]
+        wins[label] = wins.get(label, 0) + 1
+    kept = [r for r in records.values() if r["kept"]]
+    summary = {"frames_with_pose": sum(T is not None for T in out), "frames_kept": len(kept), "min_edge_gain": cfg.frame_min_edge_gain, "judge_within_px": cfg.frame_judge_within_px, "chosen": wins, "candidates_fitted": counts["fits"], "renders": aligner.renders}
     if cfg.frame_wide_starts_below > 0:
-        summary["wide_starts"] = {"below_judged_share": cfg.frame_wide_starts_below, "min_gain": cfg.frame_wide_starts_min_gain, "frames": widened, "won": moved_wins}
+        summary["wide_starts"] = {"below_judged_share": cfg.frame_wide_starts_below, "min_gain": cfg.frame_wide_starts_min_gain, "frames": counts["widened"], "won": counts["moved_wins"]}
     if cfg.frame_track:
+        won = sorted(sources)
         summary["track"] = {"min_gain": cfg.frame_track_min_gain, "hold_share": cfg.frame_track_hold_share, "jump_m": cfg.frame_track_jump_m, "alone_edge_share": cfg.frame_track_alone_edge_share,
-                            "skip_within_px": cfg.frame_track_skip_within_px, "frames": tracked, "won": track_wins, "without_pnp_pose": outline_only, "skipped_at_own_fit": track_skipped,
-                            "won_frames": won_frames}
+                            "skip_within_px": cfg.frame_track_skip_within_px, **forward, "won_frames": won, "won_from": [sources[i] for i in won]}
+        if cfg.frame_track_backward:
+            summary["track"]["backward"] = backward
     if kept:
         summary["edge_share_before"] = round(float(np.median([r["edge_share_before"] for r in kept])), 4)
         summary["edge_share_after"] = round(float(np.median([r["edge_share_after"] for r in kept])), 4)
