@@ -254,7 +254,7 @@ def test_single_mode_prints_and_writes_a_verdict_per_frame(good_episode, tmp_pat
     assert (track is not None) == res["settings"]["outline_frame_track"]
     if track:
         assert f"{len(track['won_frames'])} of {len(posed)} frame poses are the fit from the pose of the frame" in r.stdout
-        assert len(track["won_from"]) == len(track["won_frames"]) and all(abs(a - b) >= 1 for a, b in zip(track["won_frames"], track["won_from"]))
+        assert len(track["won_from"]) == len(track["won_frames"]) and all(a != b and res["frames"][b]["T_cam_base"] is not None for a, b in zip(track["won_frames"], track["won_from"]))
         assert {i for i, fr in enumerate(res["frames"]) if fr.get("keypoints_from") == "tracked outline"} <= set(track["won_frames"])
 
 

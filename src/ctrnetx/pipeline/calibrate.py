@@ -530,8 +530,8 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
     precise from the rest (`bench/frame_verdicts.py`). A NaN confidence: the pose rests on no
     keypoints (the frame before's pose fitted to this frame's outline, `TRACKED_LABEL`).
     `tracked_from_usable`: the pose is the fit from the pose of the frame before (or, on the
-    pass back, after), which is usable; with at least `cfg.frame_tracked_usable_edge_share` of the outline on edges the
-    keypoints' confidence is then not held against it (`carried_from_frame_before` in the record)."""
+    pass back, after), which is usable; with at least `cfg.frame_tracked_usable_edge_share` of
+    the outline on edges the keypoints' confidence is then not held against it (`carried_from_frame_before` in the record)."""
     reasons = []
     # the frame before's keypoints and this frame's outline hold a carried pose: its own keypoints' confidence is not read
     carried = tracked_from_usable and edge_share is not None and edge_share >= cfg.frame_tracked_usable_edge_share
@@ -558,20 +558,24 @@ def frame_verdict(confidence: float, edge_share: float | None, cfg: CalibrationC
 def _chained_frame_verdicts(T_frames: list, conf: list[float], shares: list, consensus: list, sources: dict[int, int], cfg: CalibrationConfig) -> list[dict | None]:
     """`frame_verdict` of every frame with a pose; a frame in `sources` (its pose is the track's
     fit from the pose of frame `sources[i]`, the one before or after it) is `tracked_from_usable`
-    where that frame's verdict is usable. Carrying only turns doubtful frames usable, so the
-    verdicts are found by repeating until none changes: a frame is usable through the track only
-    along a chain that starts at a frame usable on its own (on a forward-only track, the verdicts
-    in time order)."""
-    carried_ok = {i: False for i in sources}
-    while True:
-        verdicts = [None if T is None else frame_verdict(conf[i], shares[i], cfg, consensus[i], tracked_from_usable=carried_ok.get(i, False)) for i, T in enumerate(T_frames)]
-        changed = False
-        for i, near in sources.items():
-            ok = verdicts[near] is not None and verdicts[near]["label"] == "usable"
-            if ok and not carried_ok[i]:
-                carried_ok[i] = changed = True
-        if not changed:
-            return verdicts
+    where that frame's verdict is usable. A frame is usable through the track only along a chain
+    that starts at a frame usable on its own: the verdicts without the track first, then from
+    each usable frame to the frames carried from it, each judged again once."""
+    verdicts = [None if T is None else frame_verdict(conf[i], shares[i], cfg, consensus[i]) for i, T in enumerate(T_frames)]
+    carried_from: dict[int, list[int]] = {}
+    for i, near in sources.items():
+        carried_from.setdefault(near, []).append(i)
+    todo = [i for i, v in enumerate(verdicts) if v is not None and v["label"] == "usable"]
+    carried: set[int] = set()
+    while todo:
+        for i in carried_from.get(todo.pop(), ()):
+            if verdicts[i] is not None and i not in carried:
+                carried.add(i)
+                was_usable = verdicts[i]["label"] == "usable"  # already in todo
+                verdicts[i] = frame_verdict(conf[i], shares[i], cfg, consensus[i], tracked_from_usable=True)
+                if verdicts[i]["label"] == "usable" and not was_usable:
+                    todo.append(i)
+    return verdicts
 
 
 def _track_sources(track: dict) -> dict[int, int]:
