@@ -86,3 +86,51 @@ def test_run_folder_keeps_the_rng_state_and_checks_settings(tmp_path):
     torch.manual_seed(99)
     assert run.load()["step"] == 3
     assert torch.equal(torch.rand(3), expected)
+
+
+def test_the_weight_average_follows_the_weights_by_its_decay():
+    from ctrnetx.train.keypoints import WeightAverage
+
+    net = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    with torch.no_grad():
+        net[0].weight.fill_(1.0)
+    average = WeightAverage(net, 0.9)
+    with torch.no_grad():
+        net[0].weight.fill_(3.0)
+    net.train()
+    net(torch.randn(5, 3))  # moves BatchNorm's statistics and its batch count
+    for _ in range(4):
+        average.update(net)
+    expected = 3.0 + (1.0 - 3.0) * 0.9**4  # the start's share shrinks by the decay per step
+    assert torch.allclose(average.model[0].weight, torch.full((2, 3), expected))
+    assert torch.allclose(average.model[1].running_mean, net[1].running_mean * (1 - 0.9**4))
+    assert int(average.model[1].num_batches_tracked) == int(net[1].num_batches_tracked) == 1
+    assert not any(p.requires_grad for p in average.model.parameters())
+    assert net[0].weight.requires_grad and net[0].weight.detach()[0, 0].item() == 3.0  # the trained network is untouched
+
+
+def test_a_run_with_a_weight_average_resumes_it_and_validates_both(frames, tmp_path):
+    def cfg(out, steps):
+        return TrainKeypointsConfig(**{**_cfg(frames, out, steps).__dict__, "ema_decay": 0.5, "val_every": 2})
+
+    torch.manual_seed(0)
+    train_keypoints(cfg(tmp_path / "straight", 4), progress=False)
+    torch.manual_seed(0)
+    train_keypoints(cfg(tmp_path / "resumed", 2), progress=False)
+    train_keypoints(cfg(tmp_path / "resumed", 4), progress=False)
+    a = load_file(str(tmp_path / "straight" / "ema.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "ema.safetensors"))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    trained = load_file(str(tmp_path / "straight" / "model.safetensors"))
+    assert any(not torch.equal(a[k], trained[k]) for k in a if k.startswith("heatmap_head."))
+    with open(tmp_path / "straight" / "metrics.jsonl") as f:
+        records = [json.loads(line) for line in f]
+    assert [r["step"] for r in records] == [2, 4]
+    assert all("median_px" in r["val_ema"]["dark"] for r in records)
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "straight" / "best.safetensors"), "pt") as f:
+        assert json.loads(f.metadata()["weights"]) in ("trained", "ema")
+    with pytest.raises(InputError, match="--ema-decay"):
+        train_keypoints(TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "bad", 2).__dict__, "ema_decay": 1.5}), progress=False)

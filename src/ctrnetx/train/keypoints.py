@@ -8,10 +8,17 @@ the Gaussian one (`"peak"`); out-of-frame ones weight 1 with an all-zero target,
 Writes to OUT: `config.json` (resolved settings), `checkpoint.pt` (model, optimiser, step; for
 resume), `model.safetensors` (latest weights) and `best.safetensors` (best validation), and
 `metrics.jsonl`. Re-running the same command resumes from `checkpoint.pt`.
+
+With `ema_decay > 0` the run also keeps an exponential moving average of the weights and
+BatchNorm statistics (`WeightAverage`), validates it beside the trained weights and writes it to
+`ema.safetensors`; `best.safetensors` is then whichever of the two validated best (its metadata
+says which). The average is a model soup along the run's own path: the earlier shipped models
+that transferred best to real frames were averages of two runs.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -63,8 +70,33 @@ class TrainKeypointsConfig:
     freeze_backbone: bool = False
     bf16: bool = False  # bf16 autocast; measured slower than fp32 for depthwise convolutions on AVX2 CPUs
     loader_workers: int = 1
+    # decay per step of the weight average (0: none); 0.999 averages about the last 1,000 steps
+    ema_decay: float = 0.0
     seed: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+class WeightAverage:
+    """Exponential moving average of a network's floating-point parameters and buffers:
+    `avg <- decay * avg + (1 - decay) * current` after every step; integer buffers (BatchNorm's
+    batch counts) are copied. `model` is a copy of the network that holds the average."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise InputError(f"the weight average's decay must lie between 0 and 1, got {decay}")
+        self.decay = decay
+        self.model = copy.deepcopy(model)
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        own = self.model.state_dict()
+        for name, value in model.state_dict().items():
+            if value.is_floating_point():
+                own[name].lerp_(value.detach(), 1.0 - self.decay)
+            else:
+                own[name].copy_(value)
 
 
 def collate_frames(batch: list[dict]) -> dict:
@@ -155,6 +187,8 @@ def _config_dict(cfg: TrainKeypointsConfig) -> dict:
 
 def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
     """Train (or resume) and return the last validation metrics."""
+    if cfg.ema_decay and not 0.0 < cfg.ema_decay < 1.0:
+        raise InputError(f"--ema-decay must lie between 0 and 1 (0.999 averages about the last 1,000 steps; 0 turns it off), got {cfg.ema_decay}")
     torch.manual_seed(cfg.seed)
     robot = load_robot(cfg.robot)
     kps = robot.keypoint_set(cfg.keypoint_set)
@@ -190,6 +224,16 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, best = int(ck["step"]), float(ck["best"])
+    average = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
+    if average is not None and ck is not None and "ema" in ck:
+        average.model.load_state_dict(ck["ema"])
+
+    def checkpoint() -> dict:
+        state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "best": best}
+        if average is not None:
+            state["ema"] = average.model.state_dict()
+        return state
+
     train_ds = FrameDataset(train_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), cfg.augment, cfg.seed, cfg.occluded_weight, cfg.occluded_target)
     val_ds = FrameDataset(val_files, cfg.keypoint_set, net_cfg.part_names, (cfg.input_width, cfg.input_height), None)
     val_loader = torch.utils.data.DataLoader(val_ds, batch_size=16, collate_fn=collate_frames)
@@ -217,23 +261,32 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
                 out = model(batch["image"].contiguous(memory_format=torch.channels_last))
             loss, parts = keypoint_loss(out, batch, codec, cfg)
             apply_gradients(model, opt, loss)
+            if average is not None:
+                average.update(model)
             step += 1
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.4f}", hm=f"{parts['heatmap']:.4f}")
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                run.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "best": best})
+                run.save(checkpoint())
                 save_model(model, os.path.join(cfg.out, "model.safetensors"), {"step": step})
+                if average is not None:
+                    save_model(average.model, os.path.join(cfg.out, "ema.safetensors"), {"step": step, "ema_decay": cfg.ema_decay})
             if step % cfg.val_every == 0 or step == cfg.steps:
                 last_val = validate(model, val_loader, codec)
-                score = last_val["dark"]["median_px"]
                 rec = {"step": step, "loss": loss.item(), **parts, "val": last_val, "elapsed_s": round(time.time() - t0, 1)}
+                candidates = [("trained", model, last_val)]
+                if average is not None:
+                    rec["val_ema"] = validate(average.model, val_loader, codec)
+                    candidates.append(("ema", average.model, rec["val_ema"]))
                 with open(metrics_path, "a") as f:
                     f.write(json.dumps(rec) + "\n")
-                if score < best:
-                    best = score
-                    save_model(model, os.path.join(cfg.out, "best.safetensors"), {"step": step, "val": last_val})
-                run.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "best": best})
-                bar.write(f"step {step}: DARK median {score:.2f} px, PCK@5 {last_val['dark']['pck5']:.3f}, mask IoU {last_val['mask_iou']:.3f}, parts {last_val['part_accuracy']:.3f}")
+                which, net, val = min(candidates, key=lambda c: c[2]["dark"]["median_px"])
+                if val["dark"]["median_px"] < best:
+                    best = val["dark"]["median_px"]
+                    save_model(net, os.path.join(cfg.out, "best.safetensors"), {"step": step, "val": val, "weights": which})
+                run.save(checkpoint())
+                for name, _, v in candidates:
+                    bar.write(f"step {step} ({name}): DARK median {v['dark']['median_px']:.2f} px, PCK@5 {v['dark']['pck5']:.3f}, mask IoU {v['mask_iou']:.3f}, parts {v['part_accuracy']:.3f}")
     bar.close()
     return last_val
 
