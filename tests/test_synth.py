@@ -444,3 +444,32 @@ def _prop_z(renderer, prop) -> float:
     import pybullet as pb
 
     return pb.getBasePositionAndOrientation(prop.body, physicsClientId=renderer.client)[0][2]
+
+
+def test_a_robot_spec_named_by_a_relative_path_is_found_from_any_working_directory(tmp_path, monkeypatch):
+    import shutil
+    from importlib import resources
+
+    from ctrnetx.data.episode import load_episode, robot_ref_of
+    from ctrnetx.data.frames import FrameDataset, list_frames
+    from ctrnetx.robot.spec import load_robot
+
+    work = tmp_path / "work"
+    (work / "specs").mkdir(parents=True)
+    shutil.copy(str(resources.files("ctrnetx.robot") / "robots" / "panda.yaml"), work / "specs" / "mine.yaml")
+    monkeypatch.chdir(work)  # the spec is named relative to where the data is made
+    generate(SynthJob("eps", 1, seed=5, workers=1, robot="specs/mine.yaml"), config_from_options("episode", 96, 64, 2), progress=False)
+    generate(SynthJob("frames", 2, seed=5, workers=1, robot="specs/mine.yaml"), config_from_options("full", 96, 64, 5), progress=False)
+    generate(SynthJob("frames", 3, seed=5, workers=1, robot="specs/mine.yaml"), config_from_options("full", 96, 64, 5), progress=False)  # resumes
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # ... and read from somewhere else
+    ep_dir = str(work / "eps" / "episodes" / "episode_00000")
+    ref = robot_ref_of(ep_dir)
+    assert os.path.samefile(ref, work / "specs" / "mine.yaml")
+    robot = load_robot(ref)
+    assert len(load_episode(ep_dir, robot.joint_names)) == 2
+    files = [f for f in list_frames([str(work / "frames")]) if not f.endswith("ground_truth.json")]
+    assert len(files) == 3
+    item = FrameDataset(files, "ctrnetx", list(robot.part_names), (96, 64), None)[0]
+    assert item["uv"].shape[0] == len(robot.keypoint_set("ctrnetx").names)

@@ -63,9 +63,7 @@ def robot_ref_of(root: str) -> str:
     for key in ("robot", "spec", "urdf"):
         if key in d:
             ref = str(d[key])
-            if key != "robot" and not os.path.isabs(ref):
-                ref = os.path.join(root, ref)
-            return ref
+            return ref if key == "robot" else resolved_robot_ref(ref, root)
     raise InputError(f"{path} needs a 'robot', 'spec' or 'urdf' entry")
 
 
@@ -147,7 +145,24 @@ def write_episode_files(root: str, intr: Intrinsics, image_names: list[str], joi
         w.writerow([name, *(f"{v:.8f}" for v in q)])
     write_atomic_bytes(os.path.join(root, "joints.csv"), buf.getvalue().encode())
     key = "urdf" if robot_ref.endswith(".urdf") else ("spec" if robot_ref.endswith((".yaml", ".yml")) else "robot")
-    write_json(os.path.join(root, "robot.json"), {key: robot_ref})
+    write_json(os.path.join(root, "robot.json"), {key: robot_ref if key == "robot" else stored_robot_path(robot_ref, root)})
+
+
+def stored_robot_path(path: str, folder: str) -> str:
+    """A robot spec or URDF path (absolute, or relative to the working directory) as a folder's
+    metadata stores it: relative to `folder`, which is what readers resolve it against, so the
+    folder still finds the file from another working directory, or when both move together."""
+    return os.path.relpath(os.path.abspath(path), os.path.abspath(folder))
+
+
+def resolved_robot_ref(ref: str, folder: str) -> str:
+    """A robot reference read from `folder`'s metadata: a built-in name as it is; a file path
+    relative to `folder` (as `stored_robot_path` writes it) or, for folders written before paths
+    were stored that way, relative to the working directory."""
+    if not ref.endswith((".yaml", ".yml", ".urdf")) or os.path.isabs(ref):
+        return ref
+    beside = os.path.join(folder, ref)
+    return beside if os.path.exists(beside) or not os.path.exists(ref) else ref
 
 
 def _episodes_below(folder: str) -> list[str]:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ctrnetx.data.augment import AugmentConfig, augment_sample
+from ctrnetx.data.episode import resolved_robot_ref
 from ctrnetx.data.io import read_image, read_mask
 from ctrnetx.data.relabel import derive_keypoint_labels
 from ctrnetx.errors import InputError
@@ -65,7 +66,7 @@ class FrameDataset(torch.utils.data.Dataset):
         manifest = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(meta_path))), "dataset.json")
         if manifest not in self._robots:
             with open(manifest) as f:
-                self._robots[manifest] = load_robot(json.load(f)["robot"])
+                self._robots[manifest] = load_robot(resolved_robot_ref(json.load(f)["robot"], os.path.dirname(manifest)))
         return self._robots[manifest]
 
     def __len__(self) -> int:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ctrnetx.data.episode import write_episode_files
+from ctrnetx.data.episode import resolved_robot_ref, stored_robot_path, write_episode_files
 from ctrnetx.data.io import write_image, write_json
 from ctrnetx.data.scenes import REGIMES, sample_joints, sample_trajectory
 from ctrnetx.data.synth import SampleMaker, SynthConfig
@@ -75,11 +75,20 @@ def _with_defaults(stored: dict, defaults: dict) -> dict:
     return out
 
 
+def _same_robot(stored: str, job: SynthJob) -> bool:
+    """Whether a dataset's stored robot reference names the job's robot (file paths compared
+    where they lead, so that a dataset written before paths were stored relative to it resumes)."""
+    ref = resolved_robot_ref(stored, job.out)
+    if ref.endswith((".yaml", ".yml", ".urdf")) and job.robot.endswith((".yaml", ".yml", ".urdf")):
+        return os.path.abspath(ref) == os.path.abspath(job.robot)
+    return ref == job.robot
+
+
 def _manifest(job: SynthJob, cfg: SynthConfig, robot: Robot) -> dict:
     return {
         "format": FORMAT,
         "regime": cfg.regime,
-        "robot": job.robot,
+        "robot": stored_robot_path(job.robot, job.out) if job.robot.endswith((".yaml", ".yml", ".urdf")) else job.robot,
         "seed": job.seed,
         "num": job.num,
         "joint_names": list(robot.joint_names),
@@ -205,6 +214,7 @@ def generate(job: SynthJob, cfg: SynthConfig, progress: bool = True, leave_bar: 
             old = json.load(f)
         if isinstance(old.get("config"), dict):  # settings added since it was made: their defaults
             old["config"] = _with_defaults(old["config"], json.loads(json.dumps(asdict(SynthConfig()))))
+        old["robot"] = manifest["robot"] if _same_robot(str(old.get("robot")), job) else old.get("robot")
         same = {k: v for k, v in old.items() if k != "num"} == {k: v for k, v in json.loads(json.dumps(manifest)).items() if k != "num"}
         if not same:
             raise InputError(f"{job.out} already holds a dataset made with other settings; choose a new output folder")
