@@ -144,8 +144,16 @@ def write_episode_files(root: str, intr: Intrinsics, image_names: list[str], joi
     for name, q in zip(image_names, np.asarray(joints)):
         w.writerow([name, *(f"{v:.8f}" for v in q)])
     write_atomic_bytes(os.path.join(root, "joints.csv"), buf.getvalue().encode())
-    key = "urdf" if robot_ref.endswith(".urdf") else ("spec" if robot_ref.endswith((".yaml", ".yml")) else "robot")
-    write_json(os.path.join(root, "robot.json"), {key: robot_ref if key == "robot" else stored_robot_path(robot_ref, root)})
+    if not is_robot_file(robot_ref):
+        write_json(os.path.join(root, "robot.json"), {"robot": robot_ref})
+    else:
+        key = "urdf" if robot_ref.endswith(".urdf") else "spec"
+        write_json(os.path.join(root, "robot.json"), {key: stored_robot_path(robot_ref, root)})
+
+
+def is_robot_file(ref: str) -> bool:
+    """Whether a robot reference names a file (a spec .yaml or a .urdf) rather than a built-in robot."""
+    return ref.endswith((".yaml", ".yml", ".urdf"))
 
 
 def stored_robot_path(path: str, folder: str) -> str:
@@ -159,7 +167,7 @@ def resolved_robot_ref(ref: str, folder: str) -> str:
     """A robot reference read from `folder`'s metadata: a built-in name as it is; a file path
     relative to `folder` (as `stored_robot_path` writes it) or, for folders written before paths
     were stored that way, relative to the working directory."""
-    if not ref.endswith((".yaml", ".yml", ".urdf")) or os.path.isabs(ref):
+    if not is_robot_file(ref) or os.path.isabs(ref):
         return ref
     beside = os.path.join(folder, ref)
     return beside if os.path.exists(beside) or not os.path.exists(ref) else ref

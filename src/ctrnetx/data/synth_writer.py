@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ctrnetx.data.episode import resolved_robot_ref, stored_robot_path, write_episode_files
+from ctrnetx.data.episode import is_robot_file, resolved_robot_ref, stored_robot_path, write_episode_files
 from ctrnetx.data.io import write_image, write_json
 from ctrnetx.data.scenes import REGIMES, sample_joints, sample_trajectory
 from ctrnetx.data.synth import SampleMaker, SynthConfig
@@ -79,7 +79,7 @@ def _same_robot(stored: str, job: SynthJob) -> bool:
     """Whether a dataset's stored robot reference names the job's robot (file paths compared
     where they lead, so that a dataset written before paths were stored relative to it resumes)."""
     ref = resolved_robot_ref(stored, job.out)
-    if ref.endswith((".yaml", ".yml", ".urdf")) and job.robot.endswith((".yaml", ".yml", ".urdf")):
+    if is_robot_file(ref) and is_robot_file(job.robot):
         return os.path.abspath(ref) == os.path.abspath(job.robot)
     return ref == job.robot
 
@@ -88,7 +88,7 @@ def _manifest(job: SynthJob, cfg: SynthConfig, robot: Robot) -> dict:
     return {
         "format": FORMAT,
         "regime": cfg.regime,
-        "robot": stored_robot_path(job.robot, job.out) if job.robot.endswith((".yaml", ".yml", ".urdf")) else job.robot,
+        "robot": stored_robot_path(job.robot, job.out) if is_robot_file(job.robot) else job.robot,
         "seed": job.seed,
         "num": job.num,
         "joint_names": list(robot.joint_names),

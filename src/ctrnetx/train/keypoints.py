@@ -82,9 +82,7 @@ class WeightAverage:
     batch counts) are copied. `model` is a copy of the network that holds the average."""
 
     def __init__(self, model: torch.nn.Module, decay: float):
-        if not 0.0 < decay < 1.0:
-            raise InputError(f"the weight average's decay must lie between 0 and 1, got {decay}")
-        self.decay = decay
+        self.decay = decay  # in (0, 1); `train_keypoints` checks the setting before the run starts
         self.model = copy.deepcopy(model)
         for p in self.model.parameters():
             p.requires_grad_(False)
