@@ -470,10 +470,45 @@ def test_an_outline_on_edges_everywhere_is_reported_although_the_keypoints_contr
     assert cal.summary["outline"]["contradicts_keypoints"]
 
 
+def test_a_photograph_whose_outline_contradicts_its_keypoints_reports_the_frame_fit(episode_dir, panda, monkeypatch):
+    """One frame alone, an outline fit turned 10 deg away that the keypoints contradict: batch
+    mode reports the frame's own fit to its outline and keypoints (single mode's pose, near the
+    truth here) instead of the keypoint estimate, and says so; with `outline_photo_frame_fit`
+    off, or in an episode of many configurations, the keypoint estimate is reported as before."""
+    import cv2
+
+    from ctrnetx.pipeline import outline
+
+    ep = load_episode(episode_dir, panda.joint_names)
+    gt = load_ground_truth(episode_dir)
+    det, T_true = _oracle(ep, gt, panda, 1.0, 0.0)
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(10.0), 0.0]))[0]
+
+    def fake_align(episode, robot, T0, cfg=None, keypoint_agreement=None, extra_starts=()):
+        return turn @ T0, {"frames": len(outline.distinct_configurations(episode.joints)), "edge_share_before": 0.6, "edge_share_after": 0.7,
+                           "edge_share_within_keep_px_after": 0.6, "points": 500, "kept": True, "sigma_translation_m": 0.001, "sigma_rotation_deg": 0.1}
+
+    monkeypatch.setattr(outline, "align_outline", fake_align)
+    one = dataclasses.replace(ep, image_names=ep.image_names[3:4], joints=ep.joints[3:4])
+    det1 = Detections(det.uv[3:4], det.confidence[3:4], det.part_prob[3:4], det.mask_prob[3:4])
+    cal = calibrate_from_detections(one, panda, "ctrnetx", list(panda.part_names), det1, CalibrationConfig(bootstrap=0))
+    o = cal.summary["outline"]
+    assert o["contradicts_keypoints"] and o["reported"] == "frame fit"
+    assert not np.allclose(cal.T_cam_base, o["T_cam_base_keypoints"]) and not np.allclose(cal.T_cam_base, o["T_cam_base_outline"])
+    assert episode_errors(cal.T_cam_base, T_true, panda, one.joints)["add_m"] < 0.01
+    assert cal.summary["verdict"]["label"] == "doubtful" and "the frame's own fit to both is reported" in " ".join(cal.summary["verdict"]["reasons"])
+    cal = calibrate_from_detections(one, panda, "ctrnetx", list(panda.part_names), det1, CalibrationConfig(bootstrap=0, outline_photo_frame_fit=False))
+    assert cal.summary["outline"]["reported"] == "keypoint estimate" and np.allclose(cal.T_cam_base, cal.summary["outline"]["T_cam_base_keypoints"])
+    cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, outline_trusted_edge_share=1.01))
+    assert cal.summary["outline"]["reported"] == "keypoint estimate" and np.allclose(cal.T_cam_base, cal.summary["outline"]["T_cam_base_keypoints"])
+
+
 def test_single_frames_give_the_episode_alignment_one_more_start(episode_dir, panda):
     """Batch mode's outline starts include single mode's poses of one frame per configuration,
     combined (`outline_frames_start`): from good detections that start lies near the truth; with
-    fewer than 3 frames that have keypoints there is none."""
+    fewer than 3 frames that have keypoints there is none, unless the episode has fewer
+    configurations than that (a photograph), whose start is then the frame's own fit."""
     from ctrnetx.pipeline.calibrate import _frames_start
     from ctrnetx.pipeline.visibility import decide
 
@@ -495,6 +530,12 @@ def test_single_frames_give_the_episode_alignment_one_more_start(episode_dir, pa
     assert "single frames" in [r["start"] for r in cal.summary["outline"]["starts"]]
     cal = calibrate_from_detections(ep, panda, "ctrnetx", list(panda.part_names), det, CalibrationConfig(bootstrap=0, outline_frames_start=False))
     assert "single frames" not in [r["start"] for r in cal.summary["outline"]["starts"]]
+    # one frame alone: its own fit is the start, and without keypoints there is none
+    one = dataclasses.replace(ep, image_names=ep.image_names[3:4], joints=ep.joints[3:4])
+    det1 = Detections(det.uv[3:4], det.confidence[3:4], det.part_prob[3:4], det.mask_prob[3:4])
+    T1 = _frames_start(one, panda, kps, kp3d[3:4], det1, vis.keypoint_ok[3:4], ep.intrinsics.K, ep.distortion, w, h, thr, cfg, None)
+    assert T1 is not None and episode_errors(T1, T_true, panda, one.joints)["add_m"] < 0.01
+    assert _frames_start(one, panda, kps, kp3d[3:4], det1, few[3:4], ep.intrinsics.K, ep.distortion, w, h, thr, cfg, None) is None
 
 
 def test_multi_scale_detection_maps_every_scale_back_to_the_same_image_point(monkeypatch):

@@ -278,7 +278,8 @@ def _print_calibration(res: dict) -> None:
                 typer.echo(f"outline: used although its pose explains only {100 * o['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on "
                            f"(the keypoint estimate {100 * o['keypoint_agreement_before']:.0f} %): {100 * o['edge_share_within_keep_px_after']:.0f} % of it lies on image edges")
         elif o.get("contradicts_keypoints"):
-            typer.echo(f"outline: not used (its pose explains {100 * o['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on, the keypoint estimate {100 * o['keypoint_agreement_before']:.0f} %)")
+            instead = "; the frame's own fit to its outline and keypoints is reported" if o.get("reported") == "frame fit" else ""
+            typer.echo(f"outline: not used (its pose explains {100 * o['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on, the keypoint estimate {100 * o['keypoint_agreement_before']:.0f} %){instead}")
         else:
             typer.echo(f"outline: not used (the outline matched image edges no better than the keypoint estimate: {100 * o['edge_share_after']:.0f} % vs {100 * o['edge_share_before']:.0f} %)")
     if "frame_outline" in res:

@@ -98,6 +98,11 @@ class CalibrationConfig:
     # ones) the loss was at most 0.19 where it helped and 0.34-1.0 on the 8 it now drops, 7 of
     # which it had made worse (docs/error_budget.md)
     outline_max_agreement_loss: float = 0.3
+    # ... except in a photograph (an episode of fewer than 3 configurations, where the keypoint
+    # estimate is a PnP on one view's few detections and its own inliers are what it is judged
+    # against): there the frame's own fit to its outline and keypoints together, single mode's
+    # pose, is reported instead (the verdict stays doubtful; docs/pipeline.md, photographs)
+    outline_photo_frame_fit: bool = True
     # ... unless at least this share of its outline lies on edges within `outline_keep_within_px`
     # over at least 3 configurations: such an outline is trusted over the detections, in the
     # choice of the start too (`OutlineConfig.trusted_edge_share`; above 1: never)
@@ -499,8 +504,9 @@ def verdict(summary: dict, cfg: CalibrationConfig) -> dict:
     outline = summary.get("outline")
     if outline and outline.get("contradicts_keypoints"):
         label = "doubtful"
+        reported = "the frame's own fit to both is reported" if outline.get("reported") == "frame fit" else "the keypoint estimate is reported"
         reasons.append(f"the robot's outline fits a pose that only {100 * outline['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on agree with "
-                       f"(the keypoint estimate: {100 * outline['keypoint_agreement_before']:.0f} %): the two cues disagree, the keypoint estimate is reported")
+                       f"(the keypoint estimate: {100 * outline['keypoint_agreement_before']:.0f} %): the two cues disagree, {reported}")
     if outline and outline.get("trusted_over_keypoints"):
         label = "usable" if label == "good" else label
         reasons.append(f"only {100 * outline['keypoint_agreement_after']:.0f} % of the keypoints the estimate rests on agree with the robot's outline "
@@ -698,12 +704,14 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                     reprojects within the RANSAC radius."""
                     return keypoint_agreement(T, kp3d, det.uv, among, K, dist, thr)
 
-                extra = []
-                if cfg.outline_starts and cfg.outline_frames_start:
-                    T_frames_start = _frames_start(episode, robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, px_scale)
-                    if T_frames_start is not None:
-                        extra = [({"start": "single frames"}, T_frames_start)]
-                T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, used, px_scale, extra)
+                from ctrnetx.pipeline.outline import distinct_configurations
+
+                as_start = cfg.outline_starts and cfg.outline_frames_start
+                photograph = cfg.outline_photo_frame_fit and len(distinct_configurations(episode.joints)) < 3
+                T_frames_start = _frames_start(episode, robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, px_scale) if as_start or photograph else None
+                extra = [({"start": "single frames"}, T_frames_start)] if as_start and T_frames_start is not None else []
+                photo_fit = T_frames_start if photograph else None
+                T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, used, px_scale, extra, photo_fit)
         else:
             summary["reason"] = result.reason
     else:
@@ -835,7 +843,9 @@ def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:
     """A start for the episode alignment from single frames: single mode's pose (PnP, then fitted to
     the frame's outline and keypoints) of one frame per configuration the start choice uses,
-    combined (`combine_poses`); None with fewer than 3 frame poses."""
+    combined (`combine_poses`); None with fewer than 3 frame poses, or in an episode of one or
+    two configurations (a photograph) fewer than it has: there the start is the frame's own fit,
+    the pose single mode would report."""
     from types import SimpleNamespace
 
     from ctrnetx.pipeline.outline import align_frames, representative_frames
@@ -848,20 +858,24 @@ def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: De
     candidates: list = [[] for _ in range(len(episode))]
     for i, c in zip(frames, found):
         candidates[i] = c
-    if sum(bool(c) for c in candidates) < 3:
+    need = min(3, len(frames))
+    if sum(bool(c) for c in candidates) < need:
         return None
     _, poses, _, _ = align_frames(episode, robot, candidates, kp3d, det.uv, ocfg)
     posed = [T for T in poses if T is not None]
-    return combine_poses(posed) if len(posed) >= 3 else None
+    return combine_poses(posed) if len(posed) >= need else None
 
 
-def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, agreement, used: np.ndarray, pixel_scale: float | None = None, extra_starts: list = ()) -> np.ndarray:
+def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summary: dict, cfg: CalibrationConfig, agreement, used: np.ndarray, pixel_scale: float | None = None, extra_starts: list = (),
+                  photo_fit: np.ndarray | None = None) -> np.ndarray:
     """Refine the keypoint estimate on the robot's outline (`pipeline.outline`); records what it did
     in `summary["outline"]` (with the keypoint estimate) and returns the pose to report.
     `agreement(T, among=selected)`: share of the detections `among` that pose `T` explains; with
     `cfg.outline_starts`, several starts are compared on the selected detections first. The
     alignment is dropped when its pose explains `cfg.outline_max_agreement_loss` fewer of the
-    detections the keypoint estimate rests on (`used (T, K)`) than that estimate.
+    detections the keypoint estimate rests on (`used (T, K)`) than that estimate; the pose
+    reported then is `photo_fit (4, 4)` where given (a photograph's own fit to both cues,
+    `CalibrationConfig.outline_photo_frame_fit`), else the keypoint estimate.
     `pixel_scale`: `OutlineConfig.pixel_scale`."""
     from ctrnetx.pipeline.outline import OutlineConfig, align_outline
 
@@ -881,9 +895,11 @@ def _outline_step(episode: Episode, robot: Robot, T_keypoints: np.ndarray, summa
         record["trusted_over_keypoints"] = True
     elif record["kept"] and before - after > cfg.outline_max_agreement_loss:
         # the outline found a pose the keypoints contradict (a wrong fit on a small or hidden
-        # robot): the two cues disagree, the keypoint estimate is reported
+        # robot): the two cues disagree, the keypoint estimate is reported, or in a photograph
+        # the frame's own fit, which weighs both
         record["kept"], record["contradicts_keypoints"], record["T_cam_base_outline"] = False, True, T.tolist()
-        T = T_keypoints
+        T = T_keypoints if photo_fit is None else photo_fit
+        record["reported"] = "keypoint estimate" if photo_fit is None else "frame fit"
     dt = float(np.linalg.norm(T[:3, 3] - T_keypoints[:3, 3]))
     dr = _angle_deg(T[:3, :3], T_keypoints[:3, :3])
     summary["outline"] = {**record, "min_edge_share": ocfg.min_edge_share, "moved_translation_m": dt, "moved_rotation_deg": dr, "T_cam_base_keypoints": T_keypoints.tolist()}
