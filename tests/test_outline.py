@@ -388,6 +388,24 @@ def test_a_start_whose_outline_lies_on_edges_wins_without_keypoint_agreement(epi
     assert records[0]["chosen"]
 
 
+def test_a_photograph_s_own_fit_as_a_start_is_judged_by_its_edges_alone(episode_dir, panda):
+    """An extra start marked `judged_by_edges` (a photograph's own fit to its outline and
+    keypoints) wins on its share of edges although it explains fewer of the detections than the
+    keypoint estimate; the same start unmarked does not, in too few configurations to be
+    trusted."""
+    ep = load_episode(episode_dir, panda.joint_names)
+    T_true = np.asarray(load_ground_truth(episode_dir)["T_cam_base"])
+    T0 = start_poses(T_true, robot_centre(panda, ep.joints), (), (8.0,))[3][1]  # turned 8 deg about y: share 0.6
+    aligner = _EdgesNearTheTruth(panda, T_true)
+    aligner.cfg.start_climb_steps, aligner.cfg.start_rotations_deg, aligner.cfg.start_depth_scales = 0, (), ()
+    agreement = lambda T: 0.3 if np.allclose(T, T0) else 0.2  # noqa: E731
+    one = ep.joints[:1]
+    records, T = choose_start(aligner, T0, one, [], ep.intrinsics, agreement, [({"start": "single frames", "judged_by_edges": True}, T_true)])
+    assert records[-1]["chosen"] and records[-1]["start"] == "single frames" and np.allclose(T, T_true)
+    records, T = choose_start(aligner, T0, one, [], ep.intrinsics, agreement, [({"start": "single frames"}, T_true)])
+    assert records[0]["chosen"] and np.allclose(T, T0)
+
+
 def test_turned_starts_keep_the_robot_centre_in_place():
     T0 = np.eye(4)
     T0[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()

@@ -101,7 +101,8 @@ class CalibrationConfig:
     # ... except in a photograph (an episode of fewer than 3 configurations, where the keypoint
     # estimate is a PnP on one view's few detections and its own inliers are what it is judged
     # against): there the frame's own fit to its outline and keypoints together, single mode's
-    # pose, is reported instead (the verdict stays doubtful; docs/pipeline.md, photographs)
+    # pose, is reported instead (the verdict stays doubtful; docs/pipeline.md, photographs). That
+    # fit is also one of the outline's starts there, judged by its edges alone (`_frames_start`)
     outline_photo_frame_fit: bool = True
     # ... unless at least this share of its outline lies on edges within `outline_keep_within_px`
     # over at least 3 configurations: such an outline is trusted over the detections, in the
@@ -709,7 +710,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 as_start = cfg.outline_starts and cfg.outline_frames_start
                 photograph = cfg.outline_photo_frame_fit and len(distinct_configurations(episode.joints)) < 3
                 T_frames_start = _frames_start(episode, robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, px_scale) if as_start or photograph else None
-                extra = [({"start": "single frames"}, T_frames_start)] if as_start and T_frames_start is not None else []
+                extra = [({"start": "single frames", **({"judged_by_edges": True} if photograph else {})}, T_frames_start)] if as_start and T_frames_start is not None else []
                 photo_fit = T_frames_start if photograph else None
                 T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, used, px_scale, extra, photo_fit)
         else:

@@ -620,7 +620,8 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
     outline, recorded as `edge_share_within_judge_px`) while it explains the detections about as
     well (`keypoint_agreement(T)`: share of the selected detections it reprojects near, at most
     `start_max_agreement_loss` less) or its share reaches `trusted_edge_share` over at least
-    `trusted_min_frames` configurations; among those, the highest share wins. When the keypoint
+    `trusted_min_frames` configurations, or it is an extra start marked `judged_by_edges` (a
+    photograph's own fit, which weighs the detections itself); among those, the highest share wins. When the keypoint
     estimate's share is within that margin of 1, no other start can win and the others are
     skipped (their records say so). When another start wins, the turns are tried again from its
     briefly aligned pose, up to `start_climb_steps` times, while one gains `start_min_edge_gain`
@@ -644,10 +645,10 @@ def choose_start(aligner: OutlineAligner, T0: np.ndarray, joints: np.ndarray, im
 
     def beats(r: dict, top: dict) -> bool:
         """More of the outline on edges than `top` by the margin, and the detections explained
-        about as well as by the keypoint estimate."""
+        about as well as by the keypoint estimate (unless trusted or `judged_by_edges`)."""
         agrees = r["keypoint_agreement"] >= records[0]["keypoint_agreement"] - c.start_max_agreement_loss
         trusted = c.start_judge_within_px is not None and c.trusts(r[judge], len(joints))
-        return r[judge] >= top[judge] + c.start_min_edge_gain and (agrees or trusted)
+        return r[judge] >= top[judge] + c.start_min_edge_gain and (agrees or trusted or bool(r.get("judged_by_edges")))
 
     records, poses = [], []
     for desc, T in start_poses(T0, centre, c.start_depth_scales, c.start_rotations_deg) + list(extra_starts):
