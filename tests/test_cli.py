@@ -314,6 +314,7 @@ def test_an_adapted_calibration_reports_at_least_the_starting_models_uncertainty
     ({"start": "depth x0.8", "depth_scale": 0.8}, "the keypoint estimate with its depth x0.8"),
     ({"start": "turned -4 deg about camera y", "rotation_deg": -4.0, "axis": "y"}, "the keypoint estimate turned -4 deg about the camera's y axis"),
     ({"start": "single frames"}, "single frames' poses combined"),
+    ({"start": "single frames", "judged_by_edges": True}, "the frame's own fit (single mode's pose)"),
 ])
 def test_the_console_names_whichever_outline_start_won(start, words, capsys):
     from ctrnetx.cli import _print_calibration

@@ -239,7 +239,8 @@ def _adapt_hint(res: dict) -> str | None:
 def _start_words(start: dict) -> str:
     """Where an outline start came from (`outline.start_poses`, or single frames' poses), in words."""
     if start["start"].startswith("single frames"):
-        return "single frames' poses combined" + start["start"][len("single frames"):]  # and any turns climbed from it
+        own = "the frame's own fit (single mode's pose)" if start.get("judged_by_edges") else "single frames' poses combined"  # a photograph's, or several frames'
+        return own + start["start"][len("single frames"):]  # and any turns climbed from it
     if "depth_scale" in start:
         return f"the keypoint estimate with its depth x{start['depth_scale']:g}"
     if "rotation_deg" in start:
