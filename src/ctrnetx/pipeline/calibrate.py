@@ -98,7 +98,7 @@ class CalibrationConfig:
     # ones) the loss was at most 0.19 where it helped and 0.34-1.0 on the 8 it now drops, 7 of
     # which it had made worse (docs/error_budget.md)
     outline_max_agreement_loss: float = 0.3
-    # ... except in a photograph (an episode of fewer than 3 configurations, where the keypoint
+    # ... except in a photograph (an episode of one configuration, where the keypoint
     # estimate is a PnP on one view's few detections and its own inliers are what it is judged
     # against): there the frame's own fit to its outline and keypoints together, single mode's
     # pose, is reported instead (the verdict stays doubtful; docs/pipeline.md, photographs). That
@@ -708,7 +708,7 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 from ctrnetx.pipeline.outline import distinct_configurations
 
                 as_start = cfg.outline_starts and cfg.outline_frames_start
-                photograph = cfg.outline_photo_frame_fit and len(distinct_configurations(episode.joints)) < 3
+                photograph = cfg.outline_photo_frame_fit and len(distinct_configurations(episode.joints)) == 1
                 T_frames_start = _frames_start(episode, robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, px_scale) if as_start or photograph else None
                 extra = [({"start": "single frames", **({"judged_by_edges": True} if photograph else {})}, T_frames_start)] if as_start and T_frames_start is not None else []
                 photo_fit = T_frames_start if photograph else None
@@ -845,8 +845,8 @@ def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: De
     """A start for the episode alignment from single frames: single mode's pose (PnP, then fitted to
     the frame's outline and keypoints) of one frame per configuration the start choice uses,
     combined (`combine_poses`); None with fewer than 3 frame poses, or in an episode of one or
-    two configurations (a photograph) fewer than it has: there the start is the frame's own fit,
-    the pose single mode would report."""
+    two configurations fewer than it has (in a photograph the start is the frame's own fit, the
+    pose single mode would report)."""
     from types import SimpleNamespace
 
     from ctrnetx.pipeline.outline import align_frames, representative_frames
