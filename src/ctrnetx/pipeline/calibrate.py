@@ -710,7 +710,10 @@ def calibrate_from_detections(episode: Episode, robot: Robot, keypoint_set: str,
                 as_start = cfg.outline_starts and cfg.outline_frames_start
                 photograph = cfg.outline_photo_frame_fit and len(distinct_configurations(episode.joints)) == 1
                 T_frames_start = _frames_start(episode, robot, kps, kp3d, det, vis.keypoint_ok, K, dist, w, h, thr, cfg, px_scale) if as_start or photograph else None
-                extra = [({"start": "single frames", **({"judged_by_edges": True} if photograph else {})}, T_frames_start)] if as_start and T_frames_start is not None else []
+                extra = []
+                if as_start and T_frames_start is not None:
+                    # a photograph's own fit already weighs its detections: judged by its edges alone
+                    extra = [({"start": "single frames", "judged_by_edges": True} if photograph else {"start": "single frames"}, T_frames_start)]
                 photo_fit = T_frames_start if photograph else None
                 T_final = _outline_step(episode, robot, T_final, summary, cfg, agreement, used, px_scale, extra, photo_fit)
         else:
@@ -844,9 +847,9 @@ def frame_outline_config(cfg: CalibrationConfig, pixel_scale: float | None):
 def _frames_start(episode: Episode, robot: Robot, kps, kp3d: np.ndarray, det: Detections, selected: np.ndarray, K, dist, w: int, h: int, thr: float, cfg: CalibrationConfig, pixel_scale: float | None) -> np.ndarray | None:
     """A start for the episode alignment from single frames: single mode's pose (PnP, then fitted to
     the frame's outline and keypoints) of one frame per configuration the start choice uses,
-    combined (`combine_poses`); None with fewer than 3 frame poses, or in an episode of one or
-    two configurations fewer than it has (in a photograph the start is the frame's own fit, the
-    pose single mode would report)."""
+    combined (`combine_poses`); None with fewer frame poses than 3, or than the episode's
+    configurations where it has only one or two (a photograph's start is then the frame's own
+    fit, the pose single mode would report)."""
     from types import SimpleNamespace
 
     from ctrnetx.pipeline.outline import align_frames, representative_frames
