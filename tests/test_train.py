@@ -134,3 +134,14 @@ def test_a_run_with_a_weight_average_resumes_it_and_validates_both(frames, tmp_p
         assert json.loads(f.metadata()["weights"]) in ("trained", "ema")
     with pytest.raises(InputError, match="--ema-decay"):
         train_keypoints(TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "bad", 2).__dict__, "ema_decay": 1.5}), progress=False)
+
+
+def test_the_heatmap_width_is_stored_in_the_model_and_checked(frames, tmp_path):
+    from ctrnetx.models.store import load_model
+
+    narrow = TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "narrow", 2).__dict__, "sigma_px": 3.0})
+    train_keypoints(narrow, progress=False)
+    model = load_model(str(tmp_path / "narrow" / "model.safetensors"))
+    assert model.cfg.sigma_px == 3.0  # decoding reads the width the heatmaps were trained with
+    with pytest.raises(InputError, match="--sigma-px"):
+        train_keypoints(TrainKeypointsConfig(**{**_cfg(frames, tmp_path / "flat", 2).__dict__, "sigma_px": 0.0}), progress=False)

@@ -523,6 +523,7 @@ def train_keypoints_cmd(
     seed: int = typer.Option(0, help="Random seed."),
     freeze_backbone: bool = typer.Option(False, help="Train the decoder and heads only; the backbone (weights and BatchNorm statistics) stays as initialised."),
     ema_decay: float = typer.Option(0.0, help="Also keep a moving average of the weights with this decay per step (0.999: about the last 1,000 steps), validated beside them; 0: none."),
+    sigma_px: float = typer.Option(8.0, help="Width of the Gaussian heatmap targets in network input pixels (8: two heatmap cells); stored in the model, which decodes with it."),
 ) -> None:
     """Pre-train the keypoint network on synthetic frames (resumable)."""
     from ctrnetx.models.store import default_model_path
@@ -533,6 +534,7 @@ def train_keypoints_cmd(
         data=[str(d) for d in data], out=str(out), robot=robot, keypoint_set=keypoint_set, steps=steps, batch_size=batch_size,
         input_width=width, input_height=height, lr=lr, pretrained=not random_init, bf16=bf16, val_every=val_every, seed=seed,
         init=str(default_model_path(robot)) if init == "default" else init, freeze_backbone=freeze_backbone, ema_decay=ema_decay,
+        sigma_px=sigma_px,
     )
     metrics = train_keypoints(cfg)
     typer.echo(json.dumps(metrics, indent=1))

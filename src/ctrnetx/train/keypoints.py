@@ -187,6 +187,8 @@ def train_keypoints(cfg: TrainKeypointsConfig, progress: bool = True) -> dict:
     """Train (or resume) and return the last validation metrics."""
     if cfg.ema_decay and not 0.0 < cfg.ema_decay < 1.0:
         raise InputError(f"--ema-decay must lie between 0 and 1 (0.999 averages about the last 1,000 steps; 0 turns it off), got {cfg.ema_decay}")
+    if not cfg.sigma_px > 0:
+        raise InputError(f"--sigma-px is the width of the heatmap targets in network input pixels and must be positive (8 is two heatmap cells), got {cfg.sigma_px}")
     torch.manual_seed(cfg.seed)
     robot = load_robot(cfg.robot)
     kps = robot.keypoint_set(cfg.keypoint_set)
